@@ -1,0 +1,1 @@
+"""scanguide: constrained-optimization virtual fixtures for robot-guided ultrasound."""

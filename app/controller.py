@@ -1,0 +1,295 @@
+"""One control cycle: a small QP, solved with daqp, that turns the operator's handle into Δq.
+
+    argmin_Δq  ‖W (J Δq − Δx_d)‖² + λ‖Δq‖²
+    s.t.       H_j J_j Δq ≥ h_j          every enabled fixture j (soft, see below)
+               max(−q̇_max Δt, g(q_L − q)) ≤ Δq ≤ min(q̇_max Δt, g(q_U − q))   (hard)
+
+The objective is mink's `FrameTask` on the probe tip (its error and Jacobian, so that with no
+fixtures and no speed clipping the step equals `mink.solve_ik`), with Δx_d = K·Δt·(target ⊖
+current), clipped to the linear and angular speed limits. W is diagonal, in the probe-tip frame.
+
+Priority scheme (why the controller never raises, freezes or emits NaN):
+- Joint position and velocity limits are simple bounds: hard, always satisfiable because the box
+  is clamped to contain Δq = 0.
+- Fixture rows are daqp soft constraints (sense 8): daqp adds one slack per row, penalised by
+  s²/(2ρ). With ρ = 1e-6 a feasible fixture set is met to within ρ·λ (sub-nanometre here); a
+  contradictory set is met in the least-squares sense, and the violation is reported.
+- A violated fixture asks to close at most `recovery_speed · Δt` per cycle: its rows are relaxed
+  together (as if ε grew) until the worst row asks for exactly that, so a probe that starts off
+  its fixture returns at a bounded speed instead of jumping.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Literal
+
+import daqp
+import mink
+import mujoco
+import numpy as np
+
+from .errors import InvalidPoseError
+from .model import TIP_SITE, UR5_MAX_JOINT_SPEED, site_id
+
+if TYPE_CHECKING:
+    from .fixtures import Fixture
+
+SolverStatus = Literal["optimal", "relaxed", "fallback", "failed"]
+
+_INF = 1e30
+
+
+@dataclass
+class ControllerParams:
+    """Tunable parameters of the control cycle (all changeable live).
+
+    Attributes:
+        dt: Control period in [s].
+        gain: Spring gain K toward the handle in [1/s].
+        max_linear_speed: Clip of the commanded tip speed in [m/s].
+        max_angular_speed: Clip of the commanded angular speed in [rad/s].
+        weights: Diagonal of W: 3 position weights [1/m] then 3 orientation weights [1/rad],
+            along the probe-tip frame's axes (x array/lateral, y elevation, z axial).
+        damping: Regularisation λ on Δq in the objective, [1/rad²].
+        recovery_speed: Fastest closing of a violated fixture, in [m/s] (or [rad/s]).
+        joint_speed_limit: Joint speed limit q̇_max in [rad/s] (UR5: 180°/s).
+        position_limit_gain: Fraction of the distance to a joint limit allowed per cycle, as
+            mink's `ConfigurationLimit(gain=…)`.
+        rho_soft: daqp soft-constraint parameter ρ; slack cost is s²/(2ρ).
+    """
+
+    dt: float = 0.002
+    gain: float = 20.0
+    max_linear_speed: float = 0.10
+    max_angular_speed: float = 1.0
+    weights: tuple[float, float, float, float, float, float] = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0)
+    damping: float = 1e-8
+    recovery_speed: float = 0.05
+    joint_speed_limit: float = UR5_MAX_JOINT_SPEED
+    position_limit_gain: float = 0.95
+    rho_soft: float = 1e-6
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """What one control cycle produced.
+
+    Attributes:
+        dq: Joint increment for this cycle in [rad], shape (nv,). Never NaN.
+        status: "optimal" (every fixture met), "relaxed" (the fixture set could not be met in
+            full this cycle: contradictory, or a violation being recovered), "fallback" (fixtures
+            dropped after a solver failure), "failed" (Δq = 0).
+        errors: Each enabled fixture's current true error (m or rad), before the step.
+        violations: Each enabled fixture's error beyond its tolerance (≥ 0), before the step.
+        active: Names of fixtures with at least one row at its bound after the step.
+        solve_time: Wall time of the daqp call in [s].
+        iterations: daqp iterations.
+    """
+
+    dq: np.ndarray
+    status: SolverStatus
+    errors: dict[str, float] = field(default_factory=dict)
+    violations: dict[str, float] = field(default_factory=dict)
+    active: tuple[str, ...] = ()
+    solve_time: float = 0.0
+    iterations: int = 0
+
+
+def validate_pose(position: np.ndarray, wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return a finite position [m] and a unit wxyz quaternion, or raise InvalidPoseError."""
+    p = np.asarray(position, dtype=float)
+    q = np.asarray(wxyz, dtype=float)
+    # A sum is NaN or inf whenever an element is: one cheap check on the hot path.
+    if p.shape != (3,) or not math.isfinite(float(p.sum())):
+        raise InvalidPoseError(f"position must be 3 finite numbers in m, got {position!r}")
+    if q.shape != (4,) or not math.isfinite(float(q.sum())):
+        raise InvalidPoseError(f"wxyz must be 4 finite numbers, got {wxyz!r}")
+    norm = math.sqrt(float(q @ q))
+    if norm < 1e-9:
+        raise InvalidPoseError(f"wxyz must be a non-zero quaternion, got {wxyz!r}")
+    return p, q / norm
+
+
+class Controller:
+    """The virtual-fixture controller of the probe tip.
+
+    The step is a function of (q, target, fixtures, params); the mink `Configuration` held here is
+    only a kinematics workspace of its own (never the simulation's `MjData`).
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        *,
+        params: ControllerParams | None = None,
+        fixtures: Sequence[Fixture] = (),
+        frame: str = TIP_SITE,
+    ) -> None:
+        self.model = model
+        self.params = params if params is not None else ControllerParams()
+        self.fixtures: list[Fixture] = list(fixtures)
+        self.frame = frame
+        site_id(model, frame)  # Validates the frame name.
+        self.configuration = mink.Configuration(model)
+        self.task = mink.FrameTask(
+            frame, "site", position_cost=1.0, orientation_cost=1.0, gain=1.0, lm_damping=0.0
+        )
+        self._target = mink.SE3.identity()
+        self._weights: tuple[float, ...] = ()
+        nv = model.nv
+        self._q_lower = model.jnt_range[:, 0].copy()
+        self._q_upper = model.jnt_range[:, 1].copy()
+        self._jacp = np.zeros((3, nv))
+        self._jacr = np.zeros((3, nv))
+        self._site_ids: dict[str, int] = {}
+        for fixture in self.fixtures:
+            self._site_ids[fixture.frame] = site_id(model, fixture.frame)
+
+    def add_fixture(self, fixture: Fixture) -> None:
+        """Add a fixture; its frame must be a site of the model."""
+        sid = site_id(self.model, fixture.frame)
+        self._site_ids[fixture.frame] = sid
+        self.fixtures.append(fixture)
+
+    def frame_jacobian(self, frame: str) -> np.ndarray:
+        """World-frame 6×nv Jacobian [∂p; ∂α] of a site at the last configuration."""
+        sid = self._site_ids.get(frame)
+        if sid is None:
+            sid = self._site_ids[frame] = site_id(self.model, frame)
+        mujoco.mj_jacSite(self.model, self.configuration.data, self._jacp, self._jacr, sid)
+        return np.vstack((self._jacp, self._jacr))
+
+    def _objective(self, position: np.ndarray, wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(H, f) of ½ΔqᵀHΔq + fᵀΔq for the clipped spring toward the target pose."""
+        prm = self.params
+        task = self.task
+        self._target.wxyz_xyz[:4] = wxyz
+        self._target.wxyz_xyz[4:] = position
+        task.transform_target_to_world = self._target
+        if prm.weights != self._weights:
+            task.set_position_cost(np.asarray(prm.weights[:3]))
+            task.set_orientation_cost(np.asarray(prm.weights[3:]))
+            self._weights = prm.weights
+        # One call for error and Jacobian (mink's public pair fetches the frame twice).
+        error, jacobian = task._error_and_jacobian(self.configuration)
+        # mink drives J Δq toward −gain·e; our gain is K·Δt, then each part is clipped.
+        dx_d = error * -min(prm.gain * prm.dt, 1.0)
+        for part, limit in ((slice(0, 3), prm.max_linear_speed), (slice(3, 6), prm.max_angular_speed)):
+            norm = math.sqrt(float(dx_d[part] @ dx_d[part]))
+            if norm > limit * prm.dt:
+                dx_d[part] *= limit * prm.dt / norm
+        cost = task.cost
+        WJ = cost[:, None] * jacobian
+        H = WJ.T @ WJ
+        H.flat[:: self.model.nv + 1] += prm.damping
+        f = -(cost * dx_d) @ WJ
+        return H, f
+
+    def _joint_box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        prm = self.params
+        step = prm.joint_speed_limit * prm.dt
+        upper = np.minimum(step, prm.position_limit_gain * (self._q_upper - q))
+        lower = np.maximum(-step, prm.position_limit_gain * (self._q_lower - q))
+        # Outside a limit (never expected) the box must still contain 0: only moving back in.
+        return np.minimum(lower, 0.0), np.maximum(upper, 0.0)
+
+    def step(self, q: np.ndarray, target_position: np.ndarray, target_wxyz: np.ndarray) -> StepResult:
+        """Solve one control cycle.
+
+        Args:
+            q: Measured joint positions in [rad], shape (nv,).
+            target_position: Handle position in the world frame [m], shape (3,).
+            target_wxyz: Handle orientation, unit wxyz quaternion, shape (4,).
+
+        Returns:
+            The cycle's `StepResult`.
+
+        Raises:
+            InvalidPoseError: q or the target is not finite (nothing is changed).
+        """
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.model.nq,) or not math.isfinite(float(q.sum())):
+            raise InvalidPoseError(f"q must be {self.model.nq} finite joint angles, got {q!r}")
+        target_position, target_wxyz = validate_pose(target_position, target_wxyz)
+        self.configuration.update(q)
+        H, f = self._objective(target_position, target_wxyz)
+        lower, upper = self._joint_box(q)
+
+        data = self.configuration.data
+        rows_A: list[np.ndarray] = []
+        rows_h: list[np.ndarray] = []
+        owners: list[str] = []
+        errors: dict[str, float] = {}
+        violations: dict[str, float] = {}
+        jacobians: dict[str, np.ndarray] = {}
+        recovery = self.params.recovery_speed * self.params.dt
+        for fixture in self.fixtures:
+            if not fixture.enabled:
+                continue
+            sid = self._site_ids[fixture.frame]
+            p = data.site_xpos[sid]
+            R = data.site_xmat[sid].reshape(3, 3)
+            Hx, hx = fixture.rows(p, R)
+            J = jacobians.get(fixture.frame)
+            if J is None:
+                J = jacobians[fixture.frame] = self.frame_jacobian(fixture.frame)
+            rows_A.append(Hx @ J)
+            # Bounded return: when violated by more than one recovery step, relax the whole
+            # fixture uniformly (a larger ε) so its worst row asks for exactly one step.
+            worst = float(hx.max()) if len(hx) else 0.0
+            rows_h.append(hx - (worst - recovery) if worst > recovery else hx)
+            owners.extend([fixture.name] * len(hx))
+            err = float(fixture.error(p, R))
+            errors[fixture.name] = err
+            violations[fixture.name] = max(0.0, err - fixture.tolerance)
+
+        nv = self.model.nv
+        if rows_A:
+            A = np.vstack(rows_A)
+            h_rows = np.concatenate(rows_h)
+        else:
+            A = np.zeros((0, nv))
+            h_rows = np.zeros(0)
+        m = len(h_rows)
+        bupper = np.concatenate((upper, np.full(m, _INF)))
+        blower = np.concatenate((lower, h_rows))
+        sense = np.zeros(nv + m, dtype=np.int32)
+        sense[nv:] = 8
+        t0 = time.perf_counter()
+        x, _, exitflag, info = daqp.solve(
+            H, f, A, bupper, blower, sense, rho_soft=self.params.rho_soft
+        )
+        solve_time = time.perf_counter() - t0
+        status: SolverStatus
+        if exitflag == 1:
+            status = "optimal"
+        elif exitflag == 2:
+            status = "relaxed"
+        else:
+            # Should not happen with soft rows and a box containing 0; never freeze on it.
+            x, _, exitflag, info = daqp.solve(H, f, np.zeros((0, nv)), upper, lower)
+            status = "fallback" if exitflag > 0 else "failed"
+            m = 0
+        dq = np.asarray(x, dtype=float)
+        if status == "failed" or not np.all(np.isfinite(dq)):
+            dq = np.zeros(nv)
+            status = "failed"
+        active: list[str] = []
+        if m:
+            slack = A @ dq - h_rows
+            tol = 1e-9 + 1e-6 * np.abs(h_rows)
+            for name in dict.fromkeys(owners[i] for i in np.flatnonzero(slack <= tol)):
+                active.append(name)
+        return StepResult(
+            dq=dq,
+            status=status,
+            errors=errors,
+            violations=violations,
+            active=tuple(active),
+            solve_time=solve_time,
+            iterations=int(info.get("iterations", 0)),
+        )

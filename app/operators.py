@@ -1,0 +1,881 @@
+"""Scripted operators: the simulated hand that drives headless runs.
+
+An operator maps time since the start of a run ``t`` (s) to a *handle pose*: the target the
+controller follows with a bounded spring. Every operator is a pure function of ``t`` (given
+its seed), so a run can be replayed exactly and sampled at any rate.
+
+Conventions: positions in metres (world frame), quaternions ``wxyz``, rotation vectors in rad,
+time in s.
+
+Two operators exist:
+
+* :class:`WaypointOperator` moves through a list of :class:`Waypoint` with constant velocity
+  segments, then holds. Optional physiological tremor and sideways :class:`Push` es are added on
+  top of the nominal path.
+* :class:`StaticOperator` holds one pose (the "free" baseline), with the same optional
+  perturbations.
+
+:func:`make_operator` builds either from the ``[operator]`` table of an exercise file.
+"""
+
+from __future__ import annotations
+
+import abc
+import bisect
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.errors import ExerciseError, InvalidPoseError, UnknownNameError
+
+__all__ = [
+    "HandlePose",
+    "Operator",
+    "Push",
+    "StaticOperator",
+    "Tremor",
+    "Waypoint",
+    "WaypointOperator",
+    "make_operator",
+]
+
+#: Fraction of a push's duration spent ramping in (and, separately, ramping out).
+PUSH_RAMP_FRACTION = 0.2
+#: Number of sinusoids summed per translational axis in the tremor model.
+TREMOR_COMPONENTS = 3
+
+_OPERATOR_TYPES = ("static", "waypoints")
+
+
+# --------------------------------------------------------------------------------------------
+# Small validation helpers (shared by the constructors and the factory)
+# --------------------------------------------------------------------------------------------
+
+
+def _is_number(value: object) -> bool:
+    """Return True for real numbers (int/float/numpy scalars), False for bools and the rest."""
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(
+        value, bool | np.bool_
+    )
+
+
+def _float(
+    value: object, name: str, *, minimum: float | None = None, strict: bool = False
+) -> float:
+    """Validate a finite real number, optionally bounded below.
+
+    Args:
+        value: The value to check.
+        name: Key named in the error message (e.g. ``"operator.speed"``).
+        minimum: Lower bound, or None for no bound.
+        strict: If True the bound is exclusive (``value > minimum``).
+
+    Returns:
+        The value as a Python float.
+
+    Raises:
+        ExerciseError: If the value is not a finite number or violates the bound.
+    """
+    if minimum is None:
+        requirement = "a finite number"
+    else:
+        requirement = f"a finite number {'>' if strict else '≥'} {minimum:g}"
+    if not _is_number(value):
+        raise ExerciseError(f"{name} must be {requirement}, got {value!r}")
+    number = float(value)  # type: ignore[arg-type]
+    if not math.isfinite(number):
+        raise ExerciseError(f"{name} must be {requirement}, got {value!r}")
+    if minimum is not None and (number <= minimum if strict else number < minimum):
+        raise ExerciseError(f"{name} must be {requirement}, got {value!r}")
+    return number
+
+
+def _vector3(value: object, name: str) -> np.ndarray:
+    """Validate a length-3 vector of finite numbers.
+
+    Args:
+        value: A sequence or array of three numbers.
+        name: Key named in the error message.
+
+    Returns:
+        A new float64 array of shape (3,).
+
+    Raises:
+        ExerciseError: If the value is not three finite numbers.
+    """
+
+    def error() -> ExerciseError:
+        return ExerciseError(f"{name} must be a 3-vector of finite numbers, got {value!r}")
+
+    if isinstance(value, str | bytes | Mapping):
+        raise error()
+    try:
+        items = list(value)  # type: ignore[call-overload]
+    except TypeError:
+        raise error() from None
+    if len(items) != 3 or not all(_is_number(item) for item in items):
+        raise error()
+    array = np.array([float(item) for item in items], dtype=float)
+    if not np.all(np.isfinite(array)):
+        raise error()
+    return array
+
+
+def _pose_position(value: object, name: str) -> np.ndarray:
+    """Validate a position.
+
+    Args:
+        value: Three finite numbers, m.
+        name: Argument named in the error message.
+
+    Returns:
+        A new float64 array of shape (3,).
+
+    Raises:
+        InvalidPoseError: If the value is not three finite numbers.
+    """
+
+    def error() -> InvalidPoseError:
+        return InvalidPoseError(f"{name} must be 3 finite numbers (m), got {value!r}")
+
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise error() from None
+    if array.shape != (3,) or not np.all(np.isfinite(array)):
+        raise error()
+    return array
+
+
+def _pose_quaternion(value: object, name: str) -> np.ndarray:
+    """Validate and normalise a wxyz quaternion.
+
+    Args:
+        value: Four finite numbers, not all (close to) zero.
+        name: Argument named in the error message.
+
+    Returns:
+        A new unit quaternion array, shape (4,), wxyz.
+
+    Raises:
+        InvalidPoseError: If the value is not four finite numbers or has (near) zero norm.
+    """
+
+    def error() -> InvalidPoseError:
+        return InvalidPoseError(
+            f"{name} must be a non-zero wxyz quaternion of 4 finite numbers, got {value!r}"
+        )
+
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise error() from None
+    if array.shape != (4,) or not np.all(np.isfinite(array)):
+        raise error()
+    norm = float(np.linalg.norm(array))
+    if norm < 1e-9:
+        raise error()
+    unit = array / norm
+    return unit
+
+
+def _check_time(t: float) -> float:
+    """Validate a query time ``t`` (s since start) and return it as float."""
+    if not _is_number(t) or not math.isfinite(float(t)) or float(t) < 0.0:
+        raise InvalidPoseError(f"t must be a finite time ≥ 0 s, got {t!r}")
+    return float(t)
+
+
+# --------------------------------------------------------------------------------------------
+# Quaternion helpers (wxyz)
+# --------------------------------------------------------------------------------------------
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a ⊗ b`` of two wxyz quaternions."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+
+
+def _quat_conj(q: np.ndarray) -> np.ndarray:
+    """Conjugate (inverse for unit quaternions) of a wxyz quaternion."""
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def _quat_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
+    """Unit wxyz quaternion of a rotation vector (rad)."""
+    angle = float(np.linalg.norm(rotvec))
+    half = 0.5 * angle
+    # sin(half)/angle, with its series near 0 to stay accurate.
+    scale = 0.5 - angle * angle / 48.0 if angle < 1e-6 else math.sin(half) / angle
+    return np.array([math.cos(half), *(scale * rotvec)])
+
+
+def _rotvec_from_quat(q: np.ndarray) -> np.ndarray:
+    """Rotation vector (rad, angle in [0, π]) of a unit wxyz quaternion."""
+    if q[0] < 0.0:
+        q = -q
+    vector = q[1:]
+    sin_half = float(np.linalg.norm(vector))
+    angle = 2.0 * math.atan2(sin_half, float(q[0]))
+    if sin_half < 1e-12:
+        return 2.0 * vector  # small-angle limit
+    return (angle / sin_half) * vector
+
+
+# --------------------------------------------------------------------------------------------
+# Public value types
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class HandlePose:
+    """Pose of the operator's handle.
+
+    Attributes:
+        position: (3,) position in m, world frame.
+        wxyz: (4,) unit quaternion, world frame. Its sign is continuous along a path, not
+            canonicalised: compare rotations, not components.
+    """
+
+    position: np.ndarray
+    wxyz: np.ndarray
+
+    def __post_init__(self) -> None:
+        """Store read-only float copies; raise InvalidPoseError on malformed input."""
+        object.__setattr__(self, "position", _pose_position(self.position, "HandlePose.position"))
+        object.__setattr__(self, "wxyz", _pose_quaternion(self.wxyz, "HandlePose.wxyz"))
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """One target of a :class:`WaypointOperator`.
+
+    Attributes:
+        offset: (3,) m, world frame, relative to the operator's start position.
+        position: (3,) m, absolute world position. At most one of ``offset``/``position``;
+            neither keeps the previous position.
+        rotvec: (3,) rad, rotation relative to the start orientation expressed in the start
+            probe frame, ``R = R_start @ Rot.from_rotvec(rotvec)``. None keeps the previous
+            orientation.
+        pause: Dwell time at this waypoint after reaching it, s (≥ 0).
+
+    Raises:
+        ExerciseError: On non-finite values, wrong lengths, a negative pause, or when both
+            ``offset`` and ``position`` are given.
+    """
+
+    offset: np.ndarray | None = None
+    position: np.ndarray | None = None
+    rotvec: np.ndarray | None = None
+    pause: float = 0.0
+
+    def __post_init__(self) -> None:
+        """Validate and store float copies (the caller's arrays are not aliased)."""
+        if self.offset is not None and self.position is not None:
+            raise ExerciseError(
+                "Waypoint takes at most one of offset and position, got both "
+                f"(offset={self.offset!r}, position={self.position!r})"
+            )
+        for key in ("offset", "position", "rotvec"):
+            value = getattr(self, key)
+            if value is not None:
+                object.__setattr__(self, key, _vector3(value, f"Waypoint.{key}"))
+        object.__setattr__(self, "pause", _float(self.pause, "Waypoint.pause", minimum=0.0))
+
+
+@dataclass(frozen=True)
+class Push:
+    """A sideways push of the handle.
+
+    The hand is displaced by ``offset`` with a raised-cosine ramp in over the first 20 % of
+    ``duration``, a plateau, and a raised-cosine ramp out over the last 20 %.
+
+    Attributes:
+        start: Time the push begins, s (≥ 0).
+        duration: Total push duration, s (> 0).
+        offset: (3,) displacement at the plateau, m, world frame.
+
+    Raises:
+        ExerciseError: On non-finite or out-of-range values.
+    """
+
+    start: float
+    duration: float
+    offset: np.ndarray
+
+    def __post_init__(self) -> None:
+        """Validate and store float copies (the caller's arrays are not aliased)."""
+        object.__setattr__(self, "start", _float(self.start, "Push.start", minimum=0.0))
+        object.__setattr__(
+            self, "duration", _float(self.duration, "Push.duration", minimum=0.0, strict=True)
+        )
+        object.__setattr__(self, "offset", _vector3(self.offset, "Push.offset"))
+
+    @property
+    def end(self) -> float:
+        """Time the push is over, s."""
+        return self.start + self.duration
+
+    def weight(self, t: float) -> float:
+        """Fraction of ``offset`` applied at time ``t`` (s), in [0, 1]."""
+        u = (t - self.start) / self.duration
+        if u <= 0.0 or u >= 1.0:
+            return 0.0
+        ramp = PUSH_RAMP_FRACTION
+        if u < ramp:
+            return 0.5 * (1.0 - math.cos(math.pi * u / ramp))
+        if u > 1.0 - ramp:
+            return 0.5 * (1.0 - math.cos(math.pi * (1.0 - u) / ramp))
+        return 1.0
+
+
+class Tremor:
+    """Physiological tremor: a sum of sinusoids per translational axis.
+
+    Each of the three world axes is the sum of :data:`TREMOR_COMPONENTS` sinusoids with
+    frequencies drawn uniformly in ``band`` (stratified: one per equal sub-band) and uniformly
+    random phases; the axes are independent. The common component
+    amplitude is scaled so that the long-time RMS of every axis equals ``amplitude`` exactly
+    (components at exactly equal frequencies are combined before scaling, so a zero-width
+    band works too). Over a finite window the RMS fluctuates around ``amplitude``.
+
+    Args:
+        amplitude: RMS displacement per axis, m (≥ 0). 0 gives exactly no tremor.
+        band: (low, high) frequency band, Hz, with 0 < low ≤ high.
+        seed: Seed of the numpy Generator drawing frequencies and phases.
+
+    Raises:
+        ExerciseError: On invalid amplitude or band.
+    """
+
+    def __init__(self, *, amplitude: float, band: tuple[float, float], seed: int) -> None:
+        self.amplitude = _float(amplitude, "tremor_amplitude", minimum=0.0)
+        self.band = _band(band, "tremor_hz")
+        rng = np.random.default_rng(_seed(seed))
+        low, high = self.band
+        shape = (3, TREMOR_COMPONENTS)
+        #: (3, K) component frequencies, Hz.
+        # Component k is drawn uniformly in the k-th of K equal sub-bands (stratified): the
+        # pooled frequencies stay uniform over the band while near-coincident frequencies,
+        # whose slow beats would make the RMS wander over tens of seconds, become rare.
+        strata = np.arange(TREMOR_COMPONENTS) + rng.uniform(0.0, 1.0, size=shape)
+        self.frequencies = low + (high - low) * strata / TREMOR_COMPONENTS
+        #: (3, K) component phases, rad.
+        self.phases = rng.uniform(0.0, 2.0 * math.pi, size=shape)
+        #: (3,) per-axis component amplitude, m.
+        self.component_amplitudes = np.zeros(3)
+        if self.amplitude > 0.0:
+            for axis in range(3):
+                mean_square = _asymptotic_mean_square(self.frequencies[axis], self.phases[axis])
+                self.component_amplitudes[axis] = self.amplitude / math.sqrt(mean_square)
+        self._omega = 2.0 * math.pi * self.frequencies
+
+    def __call__(self, t: float | np.ndarray) -> np.ndarray:
+        """Tremor displacement, m, world frame.
+
+        Args:
+            t: Time (s), scalar or array of shape (N,).
+
+        Returns:
+            (3,) for scalar ``t``, (N, 3) for an array.
+        """
+        times = np.asarray(t, dtype=float)
+        if self.amplitude == 0.0:
+            return np.zeros((*times.shape, 3))
+        angles = times[..., None, None] * self._omega + self.phases  # (..., 3, K)
+        return np.sin(angles).sum(axis=-1) * self.component_amplitudes
+
+
+def _asymptotic_mean_square(frequencies: np.ndarray, phases: np.ndarray) -> float:
+    """Long-time mean square of ``Σ sin(2π f_k t + φ_k)`` (unit amplitudes).
+
+    Components at exactly equal frequencies add as phasors; distinct ones contribute 1/2 each.
+    """
+    total = 0.0
+    for frequency in np.unique(frequencies):
+        phasor = np.exp(1j * phases[frequencies == frequency]).sum()
+        total += 0.5 * abs(phasor) ** 2
+    # Equal frequencies with cancelling phases are measure-zero; guard against division by 0.
+    return max(total, 1e-12)
+
+
+def _band(value: object, name: str) -> tuple[float, float]:
+    """Validate a (low, high) frequency band in Hz with 0 < low ≤ high."""
+
+    def error() -> ExerciseError:
+        return ExerciseError(
+            f"{name} must be [low, high] finite numbers in Hz with 0 < low ≤ high, got {value!r}"
+        )
+
+    if isinstance(value, str | bytes | Mapping):
+        raise error()
+    try:
+        items = list(value)  # type: ignore[call-overload]
+    except TypeError:
+        raise error() from None
+    if len(items) != 2 or not all(_is_number(item) for item in items):
+        raise error()
+    low, high = float(items[0]), float(items[1])
+    if not (math.isfinite(low) and math.isfinite(high) and 0.0 < low <= high):
+        raise error()
+    return low, high
+
+
+def _seed(value: object) -> int:
+    """Validate a non-negative integer seed."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer) or value < 0:
+        raise ExerciseError(f"seed must be a non-negative integer, got {value!r}")
+    return int(value)
+
+
+# --------------------------------------------------------------------------------------------
+# Operators
+# --------------------------------------------------------------------------------------------
+
+
+class Operator(abc.ABC):
+    """A scripted hand: handle pose as a pure function of time."""
+
+    @abc.abstractmethod
+    def handle_pose(self, t: float) -> HandlePose:
+        """Handle pose at time ``t``.
+
+        Args:
+            t: Time since the start of the run, s (finite, ≥ 0).
+
+        Returns:
+            The handle pose (world frame). Deterministic for a given seed.
+
+        Raises:
+            InvalidPoseError: If ``t`` is not a finite number ≥ 0.
+        """
+
+    @property
+    @abc.abstractmethod
+    def duration(self) -> float:
+        """Time the script needs to finish, s."""
+
+
+class _Perturbed(Operator):
+    """Shared tremor + push machinery on top of a nominal pose."""
+
+    def __init__(
+        self,
+        *,
+        tremor_amplitude: float,
+        tremor_hz: tuple[float, float],
+        pushes: Sequence[Push],
+        seed: int,
+    ) -> None:
+        self.tremor = Tremor(amplitude=tremor_amplitude, band=tremor_hz, seed=seed)
+        checked: list[Push] = []
+        for index, push in enumerate(pushes):
+            if not isinstance(push, Push):
+                raise ExerciseError(f"pushes[{index}] must be a Push, got {push!r}")
+            # Own copy, so later edits of the caller's push cannot change the script.
+            checked.append(Push(start=push.start, duration=push.duration, offset=push.offset))
+        self.pushes: tuple[Push, ...] = tuple(checked)
+
+    def _check_pushes_fit(self, duration: float) -> None:
+        """Reject pushes that would end after the script is over (they would never run)."""
+        for index, push in enumerate(self.pushes):
+            if push.end > duration + 1e-9:
+                raise ExerciseError(
+                    f"pushes[{index}] ends at {push.end:g} s, after the operator's duration "
+                    f"{duration:g} s"
+                )
+
+    @abc.abstractmethod
+    def nominal_pose(self, t: float) -> HandlePose:
+        """Handle pose at ``t`` (s) without tremor or pushes."""
+
+    def perturbation(self, t: float) -> np.ndarray:
+        """Tremor plus push displacement at ``t`` (s), (3,) m, world frame."""
+        t = _check_time(t)
+        displacement = self.tremor(t)
+        for push in self.pushes:
+            weight = push.weight(t)
+            if weight != 0.0:
+                displacement = displacement + weight * push.offset
+        return displacement
+
+    def handle_pose(self, t: float) -> HandlePose:
+        """Nominal pose plus tremor and pushes (translation only) at ``t`` (s).
+
+        Args:
+            t: Time since the start of the run, s (finite, ≥ 0).
+
+        Returns:
+            The handle pose (world frame).
+
+        Raises:
+            InvalidPoseError: If ``t`` is not a finite number ≥ 0.
+        """
+        nominal = self.nominal_pose(t)
+        return HandlePose(position=nominal.position + self.perturbation(t), wxyz=nominal.wxyz)
+
+
+class StaticOperator(_Perturbed):
+    """Holds one pose; optional tremor and pushes. The "free" baseline.
+
+    Args:
+        position: (3,) held position, m, world frame.
+        wxyz: (4,) held orientation, quaternion (normalised here).
+        duration: Script duration, s (≥ 0).
+        tremor_amplitude: Per-axis tremor RMS, m (≥ 0).
+        tremor_hz: Tremor band (low, high), Hz.
+        pushes: Pushes to apply; each must end by ``duration``.
+        seed: Seed of the tremor's random draws.
+
+    Raises:
+        InvalidPoseError: On a malformed pose.
+        ExerciseError: On invalid parameters.
+    """
+
+    def __init__(
+        self,
+        *,
+        position: Sequence[float] | np.ndarray,
+        wxyz: Sequence[float] | np.ndarray,
+        duration: float = 1.0,
+        tremor_amplitude: float = 0.0,
+        tremor_hz: tuple[float, float] = (8.0, 12.0),
+        pushes: Sequence[Push] = (),
+        seed: int = 0,
+    ) -> None:
+        super().__init__(
+            tremor_amplitude=tremor_amplitude, tremor_hz=tremor_hz, pushes=pushes, seed=seed
+        )
+        self._pose = HandlePose(
+            position=_pose_position(position, "position"), wxyz=_pose_quaternion(wxyz, "wxyz")
+        )
+        self._duration = _float(duration, "duration", minimum=0.0)
+        self._check_pushes_fit(self._duration)
+
+    @property
+    def duration(self) -> float:
+        """Script duration, s."""
+        return self._duration
+
+    def nominal_pose(self, t: float) -> HandlePose:
+        """The held pose (for any valid ``t``, s)."""
+        _check_time(t)
+        return HandlePose(position=self._pose.position, wxyz=self._pose.wxyz)  # fresh copy
+
+
+@dataclass(frozen=True)
+class _Segment:
+    """Constant-velocity move from one waypoint pose to the next."""
+
+    t_start: float  # s
+    length: float  # s, travel time (0 for a pure pause)
+    p0: np.ndarray  # (3,) m
+    p1: np.ndarray  # (3,) m
+    q0: np.ndarray  # (4,) wxyz
+    q1: np.ndarray  # (4,) wxyz, sign-aligned with q0
+    rotvec: np.ndarray  # (3,) rad, q1 = q0 ⊗ exp(rotvec), expressed in the q0 frame
+
+
+class WaypointOperator(_Perturbed):
+    """Moves through waypoints with constant-velocity segments, then holds.
+
+    Each segment runs from the previous pose (the start pose for the first) to the next
+    waypoint: a straight line at exactly ``speed`` and a geodesic slerp at no more than
+    ``angular_speed``; its duration is the larger of the two times, so position and
+    orientation arrive together (the faster one is slowed down). The profile is constant
+    velocity (velocity steps at the waypoints — the controller's bounded spring smooths them).
+    After arriving the hand dwells ``pause`` s; after the last waypoint it holds ``hold`` s.
+    After :attr:`duration` it stays at the final pose. Tremor and pushes are added to the
+    position for all ``t``.
+
+    Args:
+        start_position: (3,) pose at t = 0, m, world frame.
+        start_wxyz: (4,) orientation at t = 0, quaternion (normalised here).
+        waypoints: Targets, visited in order (may be empty: the hand just holds).
+        speed: Translational speed, m/s (> 0).
+        angular_speed: Maximum angular speed, rad/s (> 0).
+        hold: Hold after the last waypoint, s (≥ 0).
+        tremor_amplitude: Per-axis tremor RMS, m (≥ 0).
+        tremor_hz: Tremor band (low, high), Hz.
+        pushes: Pushes to apply; each must end by :attr:`duration`.
+        seed: Seed of the tremor's random draws.
+
+    Raises:
+        InvalidPoseError: On a malformed start pose.
+        ExerciseError: On invalid parameters.
+    """
+
+    def __init__(
+        self,
+        *,
+        start_position: Sequence[float] | np.ndarray,
+        start_wxyz: Sequence[float] | np.ndarray,
+        waypoints: Sequence[Waypoint],
+        speed: float,
+        angular_speed: float = 0.5,
+        hold: float = 0.5,
+        tremor_amplitude: float = 0.0,
+        tremor_hz: tuple[float, float] = (8.0, 12.0),
+        pushes: Sequence[Push] = (),
+        seed: int = 0,
+    ) -> None:
+        super().__init__(
+            tremor_amplitude=tremor_amplitude, tremor_hz=tremor_hz, pushes=pushes, seed=seed
+        )
+        self._start = HandlePose(
+            position=_pose_position(start_position, "start_position"),
+            wxyz=_pose_quaternion(start_wxyz, "start_wxyz"),
+        )
+        self.speed = _float(speed, "speed", minimum=0.0, strict=True)
+        self.angular_speed = _float(angular_speed, "angular_speed", minimum=0.0, strict=True)
+        self.hold = _float(hold, "hold", minimum=0.0)
+        if isinstance(waypoints, str | bytes) or not isinstance(waypoints, Sequence):
+            raise ExerciseError(f"waypoints must be a sequence of Waypoint, got {waypoints!r}")
+        for index, waypoint in enumerate(waypoints):
+            if not isinstance(waypoint, Waypoint):
+                raise ExerciseError(f"waypoints[{index}] must be a Waypoint, got {waypoint!r}")
+        self.waypoints: tuple[Waypoint, ...] = tuple(waypoints)
+
+        segments: list[_Segment] = []
+        arrivals: list[float] = []
+        targets: list[HandlePose] = []
+        t = 0.0
+        p_prev = self._start.position
+        q_prev = self._start.wxyz
+        for waypoint in self.waypoints:
+            if waypoint.position is not None:
+                p_next = waypoint.position.copy()
+            elif waypoint.offset is not None:
+                p_next = self._start.position + waypoint.offset
+            else:
+                p_next = p_prev
+            if waypoint.rotvec is not None:
+                q_next = _quat_mul(self._start.wxyz, _quat_from_rotvec(waypoint.rotvec))
+                q_next = q_next / np.linalg.norm(q_next)
+            else:
+                q_next = q_prev
+            if float(np.dot(q_next, q_prev)) < 0.0:
+                q_next = -q_next  # shortest path, and a sign-continuous quaternion
+            rotvec = _rotvec_from_quat(_quat_mul(_quat_conj(q_prev), q_next))
+            length = max(
+                float(np.linalg.norm(p_next - p_prev)) / self.speed,
+                float(np.linalg.norm(rotvec)) / self.angular_speed,
+            )
+            segments.append(_Segment(t, length, p_prev, p_next, q_prev, q_next, rotvec))
+            t += length
+            arrivals.append(t)
+            targets.append(HandlePose(position=p_next, wxyz=q_next))
+            t += waypoint.pause
+            p_prev, q_prev = p_next, q_next
+        self._segments = tuple(segments)
+        self._starts = [segment.t_start for segment in segments]
+        self._final = HandlePose(position=p_prev, wxyz=q_prev)
+        self._duration = t + self.hold
+        #: Time each waypoint is reached, s.
+        self.arrival_times: tuple[float, ...] = tuple(arrivals)
+        #: Nominal pose of each waypoint (world frame).
+        self.targets: tuple[HandlePose, ...] = tuple(targets)
+        self._check_pushes_fit(self._duration)
+
+    @property
+    def start(self) -> HandlePose:
+        """Pose at t = 0 (a copy)."""
+        return HandlePose(position=self._start.position, wxyz=self._start.wxyz)
+
+    @property
+    def duration(self) -> float:
+        """Time until the last waypoint is reached plus its pause and the final hold, s."""
+        return self._duration
+
+    def nominal_pose(self, t: float) -> HandlePose:
+        """Scripted pose at ``t`` (s) without tremor or pushes.
+
+        Raises:
+            InvalidPoseError: If ``t`` is not a finite number ≥ 0.
+        """
+        t = _check_time(t)
+        index = bisect.bisect_right(self._starts, t) - 1
+        if index < 0:
+            return HandlePose(position=self._start.position, wxyz=self._start.wxyz)
+        segment = self._segments[index]
+        elapsed = t - segment.t_start
+        if elapsed >= segment.length:
+            return HandlePose(position=segment.p1, wxyz=segment.q1)
+        s = elapsed / segment.length
+        position = (1.0 - s) * segment.p0 + s * segment.p1
+        wxyz = _quat_mul(segment.q0, _quat_from_rotvec(s * segment.rotvec))
+        return HandlePose(position=position, wxyz=wxyz)
+
+
+# --------------------------------------------------------------------------------------------
+# Factory
+# --------------------------------------------------------------------------------------------
+
+_COMMON_KEYS = frozenset({"type", "tremor_amplitude", "tremor_hz", "pushes"})
+_KEYS = {
+    "waypoints": _COMMON_KEYS | {"speed", "angular_speed", "hold", "waypoints"},
+    "static": _COMMON_KEYS | {"duration"},
+}
+_WAYPOINT_KEYS = frozenset({"offset", "position", "rotvec", "pause"})
+_PUSH_KEYS = frozenset({"start", "duration", "offset"})
+
+
+def _check_keys(table: Mapping[str, object], allowed: frozenset[str], name: str) -> None:
+    """Raise ExerciseError naming the first key of ``table`` not in ``allowed``."""
+    for key in table:
+        if key not in allowed:
+            raise ExerciseError(f"unknown key {name}.{key} (allowed: {', '.join(sorted(allowed))})")
+
+
+def _table_list(value: object, name: str) -> list[Mapping[str, object]]:
+    """Validate an array of tables."""
+    if isinstance(value, str | bytes | Mapping) or not isinstance(value, Sequence):
+        raise ExerciseError(f"{name} must be an array of tables, got {value!r}")
+    for index, item in enumerate(value):
+        if not isinstance(item, Mapping):
+            raise ExerciseError(f"{name}[{index}] must be a table, got {item!r}")
+    return list(value)
+
+
+def _parse_waypoint(table: Mapping[str, object], name: str) -> Waypoint:
+    """Build a Waypoint from a TOML table, with errors naming ``name``."""
+    _check_keys(table, _WAYPOINT_KEYS, name)
+    if "offset" in table and "position" in table:
+        raise ExerciseError(
+            f"{name} takes at most one of offset and position, got both "
+            f"(offset={table['offset']!r}, position={table['position']!r})"
+        )
+    vectors = {
+        key: _vector3(table[key], f"{name}.{key}")
+        for key in ("offset", "position", "rotvec")
+        if key in table
+    }
+    pause = _float(table.get("pause", 0.0), f"{name}.pause", minimum=0.0)
+    return Waypoint(
+        offset=vectors.get("offset"),
+        position=vectors.get("position"),
+        rotvec=vectors.get("rotvec"),
+        pause=pause,
+    )
+
+
+def _parse_push(table: Mapping[str, object], name: str) -> Push:
+    """Build a Push from a TOML table, with errors naming ``name``."""
+    _check_keys(table, _PUSH_KEYS, name)
+    for key in sorted(_PUSH_KEYS):
+        if key not in table:
+            raise ExerciseError(f"{name}.{key} is required")
+    return Push(
+        start=_float(table["start"], f"{name}.start", minimum=0.0),
+        duration=_float(table["duration"], f"{name}.duration", minimum=0.0, strict=True),
+        offset=_vector3(table["offset"], f"{name}.offset"),
+    )
+
+
+def make_operator(
+    spec: Mapping[str, object],
+    *,
+    start_position: Sequence[float] | np.ndarray,
+    start_wxyz: Sequence[float] | np.ndarray,
+    seed: int,
+) -> Operator:
+    """Build an operator from the ``[operator]`` table of an exercise file.
+
+    Keys: ``type`` (``"waypoints"`` | ``"static"``, required); ``tremor_amplitude`` (m),
+    ``tremor_hz`` ([low, high] Hz), ``pushes`` (array of tables ``start``, ``duration`` (s),
+    ``offset`` (m)) for both types; for ``"waypoints"``: ``speed`` (m/s, required),
+    ``angular_speed`` (rad/s), ``hold`` (s), ``waypoints`` (array of tables ``offset`` /
+    ``position`` (m), ``rotvec`` (rad), ``pause`` (s), required); for ``"static"``:
+    ``duration`` (s). The static operator holds the start pose.
+
+    Args:
+        spec: The parsed ``[operator]`` table.
+        start_position: (3,) start position, m, world frame (usually the probe's pose at t=0).
+        start_wxyz: (4,) start orientation, quaternion wxyz.
+        seed: Seed of the operator's random draws (tremor).
+
+    Returns:
+        The operator.
+
+    Raises:
+        ExerciseError: On a missing/unknown key or an invalid value; the message names the key
+            (``operator.<key>``) and the bad value.
+        UnknownNameError: On an unknown ``type``; the message lists the valid ones.
+        InvalidPoseError: On a malformed start pose.
+    """
+    if not isinstance(spec, Mapping):
+        raise ExerciseError(f"operator must be a table, got {spec!r}")
+    if "type" not in spec:
+        raise ExerciseError(f"operator.type is required (one of {', '.join(_OPERATOR_TYPES)})")
+    kind = spec["type"]
+    if not isinstance(kind, str):
+        raise ExerciseError(f"operator.type must be a string, got {kind!r}")
+    if kind not in _KEYS:
+        valid = ", ".join(repr(name) for name in _OPERATOR_TYPES)
+        raise UnknownNameError(f"unknown operator.type {kind!r}; valid types: {valid}")
+    _check_keys(spec, frozenset(_KEYS[kind]), "operator")
+    seed = _seed(seed)
+
+    tremor_amplitude = _float(
+        spec.get("tremor_amplitude", 0.0), "operator.tremor_amplitude", minimum=0.0
+    )
+    tremor_hz = _band(spec.get("tremor_hz", (8.0, 12.0)), "operator.tremor_hz")
+    pushes = [
+        _parse_push(table, f"operator.pushes[{index}]")
+        for index, table in enumerate(_table_list(spec.get("pushes", []), "operator.pushes"))
+    ]
+
+    operator: Operator
+    try:
+        if kind == "static":
+            operator = StaticOperator(
+                position=start_position,
+                wxyz=start_wxyz,
+                duration=_float(spec.get("duration", 1.0), "operator.duration", minimum=0.0),
+                tremor_amplitude=tremor_amplitude,
+                tremor_hz=tremor_hz,
+                pushes=pushes,
+                seed=seed,
+            )
+        else:
+            for key in ("speed", "waypoints"):
+                if key not in spec:
+                    raise ExerciseError(f"operator.{key} is required for type 'waypoints'")
+            waypoints = [
+                _parse_waypoint(table, f"operator.waypoints[{index}]")
+                for index, table in enumerate(_table_list(spec["waypoints"], "operator.waypoints"))
+            ]
+            operator = WaypointOperator(
+                start_position=start_position,
+                start_wxyz=start_wxyz,
+                waypoints=waypoints,
+                speed=_float(spec["speed"], "operator.speed", minimum=0.0, strict=True),
+                angular_speed=_float(
+                    spec.get("angular_speed", 0.5),
+                    "operator.angular_speed",
+                    minimum=0.0,
+                    strict=True,
+                ),
+                hold=_float(spec.get("hold", 0.5), "operator.hold", minimum=0.0),
+                tremor_amplitude=tremor_amplitude,
+                tremor_hz=tremor_hz,
+                pushes=pushes,
+                seed=seed,
+            )
+    except ExerciseError as error:
+        message = str(error)
+        if message.startswith("pushes["):  # raised by the constructor: name the table
+            raise ExerciseError(f"operator.{message}") from None
+        raise
+    return operator

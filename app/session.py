@@ -1,0 +1,245 @@
+"""The Python API for headless runs: one exercise, one simulation, one controller.
+
+    from app import Session
+    session = Session.load("stratus_line", seed=1)
+    session.run(2.0)                  # follow the exercise's scripted operator for 2 s
+    session.set_handle(position, wxyz)  # or drive the handle yourself
+    session.run(0.5)
+    print(session.state().tip_position, session.summary())
+
+The CLI and the server drive this same class. Everything here runs on the caller's thread, which
+is then the one owner of MuJoCo's data.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from .controller import Controller, StepResult, validate_pose
+from .errors import ExerciseError, FixtureParameterError, InvalidPoseError, UnknownNameError
+from .exercise import Exercise, load_exercise
+from .fixtures import Fixture, make_fixture
+from .model import TIP_SITE, load_model, site_id
+from .operators import HandlePose, Operator, make_operator
+from .recording import STATUS_CODES, Recorder, summarize, write_summary
+from .simulation import Simulation
+
+
+@dataclass(frozen=True)
+class SessionState:
+    """An immutable snapshot of the session after a control step (positions in m, wxyz)."""
+
+    time: float
+    q: np.ndarray
+    tip_position: np.ndarray
+    tip_wxyz: np.ndarray
+    handle_position: np.ndarray
+    handle_wxyz: np.ndarray
+    contact_force: float
+    status: str
+    errors: dict[str, float]
+    violations: dict[str, float]
+    active: tuple[str, ...]
+    solve_time: float
+
+
+class Session:
+    """A running exercise: simulation + controller + fixtures + the operator's handle."""
+
+    def __init__(self, exercise: Exercise, *, seed: int | None = None) -> None:
+        self.exercise = exercise
+        self.seed = exercise.seed if seed is None else seed
+        model = load_model(exercise.scene)
+        fixtures: list[Fixture] = []
+        for spec in exercise.fixtures:
+            try:
+                fixtures.append(make_fixture(spec))
+            except (FixtureParameterError, UnknownNameError) as exc:
+                raise ExerciseError(f"{exercise.source}: fixtures.{spec.get('name')}: {exc}") from None
+        self.sim = Simulation(model, control_rate=exercise.control_rate)
+        try:
+            self.controller = Controller(
+                model, params=exercise.controller_params(), fixtures=fixtures
+            )
+        except UnknownNameError as exc:
+            raise ExerciseError(f"{exercise.source}: fixtures: {exc}") from None
+        self.sim.reset(exercise.q0)
+        self.controller.configuration.update(self.sim.q)
+        self._tip = site_id(model, TIP_SITE)
+        p_start, R_start = self._tip_pose()
+        self.R_world_start = R_start.copy()
+        self.start_wxyz = _wxyz(R_start)
+        try:
+            self.operator: Operator | None = make_operator(
+                exercise.operator, start_position=p_start, start_wxyz=self.start_wxyz, seed=self.seed
+            )
+        except (InvalidPoseError, UnknownNameError) as exc:
+            raise ExerciseError(f"{exercise.source}: operator: {exc}") from None
+        self._handle = HandlePose(position=p_start.copy(), wxyz=self.start_wxyz.copy())
+        self._velocity: tuple[np.ndarray, np.ndarray] | None = None
+        self._t_operator = 0.0
+        self.recorder = Recorder([f.name for f in fixtures])
+        self._wall_time = 0.0
+        self._last: StepResult | None = None
+
+    @classmethod
+    def load(
+        cls, name_or_path: str | Path, *, overrides: Sequence[str] = (), seed: int | None = None
+    ) -> Session:
+        """Load an exercise by name (or .toml path), with `key=value` overrides."""
+        return cls(load_exercise(name_or_path, overrides), seed=seed)
+
+    # ----- inputs -------------------------------------------------------------------------
+
+    @property
+    def fixtures(self) -> list[Fixture]:
+        return self.controller.fixtures
+
+    def fixture(self, name: str) -> Fixture:
+        for fixture in self.controller.fixtures:
+            if fixture.name == name:
+                return fixture
+        known = [f.name for f in self.controller.fixtures]
+        raise UnknownNameError(f"unknown fixture {name!r}; fixtures: {known}")
+
+    @property
+    def duration(self) -> float:
+        """The exercise's duration in [s] (its own, or its operator script's)."""
+        if self.exercise.duration is not None:
+            return self.exercise.duration
+        return self.operator.duration if self.operator is not None else 0.0
+
+    def set_handle(self, position: np.ndarray, wxyz: np.ndarray) -> None:
+        """Take the handle from the scripted operator and put it at a pose (m, wxyz).
+
+        Raises:
+            InvalidPoseError: Non-finite values or a zero quaternion; nothing changes.
+        """
+        p, q = validate_pose(position, wxyz)
+        self.operator = None
+        self._velocity = None
+        self._handle = HandlePose(position=p.copy(), wxyz=q.copy())
+
+    def set_velocity(self, linear: np.ndarray, angular: np.ndarray = np.zeros(3)) -> None:
+        """Move the handle at a velocity: linear [m/s] and angular [rad/s], world frame.
+
+        Raises:
+            InvalidPoseError: Non-finite values; nothing changes.
+        """
+        v = np.asarray(linear, dtype=float)
+        w = np.asarray(angular, dtype=float)
+        if v.shape != (3,) or w.shape != (3,) or not (np.all(np.isfinite(v)) and np.all(np.isfinite(w))):
+            raise InvalidPoseError(f"velocity must be two finite 3-vectors, got {linear!r}, {angular!r}")
+        self.operator = None
+        self._velocity = (v.copy(), w.copy())
+
+    @property
+    def handle(self) -> HandlePose:
+        return self._handle
+
+    # ----- stepping -----------------------------------------------------------------------
+
+    def _tip_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        data = self.controller.configuration.data
+        return data.site_xpos[self._tip], data.site_xmat[self._tip].reshape(3, 3)
+
+    def _advance_handle(self, dt: float) -> None:
+        if self.operator is not None:
+            self._handle = self.operator.handle_pose(self._t_operator)
+            self._t_operator += dt
+        elif self._velocity is not None:
+            v, w = self._velocity
+            wxyz = self._handle.wxyz.copy()
+            speed = float(np.linalg.norm(w))
+            if speed > 0.0:
+                # World-frame angular velocity: q ← exp(w·dt) ⊗ q.
+                dq = np.zeros(4)
+                mujoco.mju_axisAngle2Quat(dq, w / speed, speed * dt)
+                mujoco.mju_mulQuat(wxyz, dq, self._handle.wxyz)
+            self._handle = HandlePose(position=self._handle.position + v * dt, wxyz=wxyz)
+
+    def step(self) -> StepResult:
+        """One control cycle: handle → QP → joint servos → physics, recorded."""
+        t_start = time.perf_counter()
+        dt = self.sim.control_dt
+        self._advance_handle(dt)
+        t = self.sim.time
+        q = self.sim.q
+        result = self.controller.step(q, self._handle.position, self._handle.wxyz)
+        p, R = self._tip_pose()
+        wxyz = _wxyz(R)
+        force = self.sim.probe_contact_force()
+        self.sim.step(result.dq)
+        row: list[float] = [t, *q, *p, *wxyz, force]
+        for fixture in self.controller.fixtures:
+            row.append(result.errors.get(fixture.name, 0.0))
+            row.append(result.violations.get(fixture.name, 0.0))
+        row += [STATUS_CODES[result.status], result.solve_time, time.perf_counter() - t_start]
+        self.recorder.append(tuple(row))
+        self._last = result
+        self._wall_time += time.perf_counter() - t_start
+        return result
+
+    def run(self, seconds: float | None = None) -> StepResult | None:
+        """Step for `seconds` of simulated time (default: the exercise's duration)."""
+        seconds = self.duration if seconds is None else seconds
+        if not np.isfinite(seconds) or seconds < 0:
+            raise ValueError(f"seconds must be a finite number ≥ 0, got {seconds!r}")
+        n = int(round(seconds / self.sim.control_dt))
+        for _ in range(n):
+            self.step()
+        return self._last
+
+    # ----- outputs ------------------------------------------------------------------------
+
+    def state(self) -> SessionState:
+        """Snapshot of the latest measured state (arrays are copies)."""
+        self.controller.configuration.update(self.sim.q)
+        p, R = self._tip_pose()
+        last = self._last
+        return SessionState(
+            time=self.sim.time,
+            q=self.sim.q,
+            tip_position=p.copy(),
+            tip_wxyz=_wxyz(R),
+            handle_position=self._handle.position.copy(),
+            handle_wxyz=self._handle.wxyz.copy(),
+            contact_force=self.sim.probe_contact_force(),
+            status=last.status if last else "optimal",
+            errors=dict(last.errors) if last else {},
+            violations=dict(last.violations) if last else {},
+            active=last.active if last else (),
+            solve_time=last.solve_time if last else 0.0,
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """Metrics of everything stepped so far (see `recording.summarize`)."""
+        return summarize(
+            self.recorder,
+            exercise=self.exercise.name,
+            tolerances={f.name: float(f.tolerance) for f in self.controller.fixtures},
+            R_world_reference=self.R_world_start,
+            wall_time=self._wall_time,
+        )
+
+    def write_outputs(self, out_dir: Path) -> tuple[Path, Path]:
+        """Write `trace.csv` and `summary.json` into out_dir (created if needed)."""
+        out_dir.mkdir(parents=True, exist_ok=True)
+        trace = out_dir / "trace.csv"
+        summary = out_dir / "summary.json"
+        self.recorder.write_csv(trace)
+        write_summary(self.summary(), summary)
+        return trace, summary
+
+
+def _wxyz(R: np.ndarray) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(R).reshape(9))
+    return quat
