@@ -16,19 +16,24 @@ from .errors import ScanguideError
 
 
 def _format_summary(summary: dict[str, Any]) -> str:
-    lines = [f"exercise {summary['exercise']}: {summary['steps']} steps, "
-             f"{summary.get('sim_time_s', 0):.2f} s simulated, real-time factor "
-             f"{summary.get('realtime_factor', 0):.1f}"]
+    lines = [
+        f"exercise {summary['exercise']}: {summary['steps']} steps, "
+        f"{summary.get('sim_time_s', 0):.2f} s simulated, real-time factor "
+        f"{summary.get('realtime_factor', 0):.1f}"
+    ]
     for name, info in summary.get("fixtures", {}).items():
         err = info["error"]
         lines.append(
             f"  {name:>14}: error mean {err['mean'] * 1e3:.4f} ± {err['std'] * 1e3:.4f}, "
-            f"max {err['max'] * 1e3:.4f} (×1e-3 m or rad), tolerance {info['tolerance'] * 1e3:.4f}, "
+            f"max {err['max'] * 1e3:.4f} (×1e-3 m or rad), "
+            f"tolerance {info['tolerance'] * 1e3:.4f}, "
             f"violated {info['violated_fraction'] * 100:.1f} % of steps"
         )
     if "orientation_error_rad" in summary:
         o = summary["orientation_error_rad"]
-        lines.append(f"  orientation error vs start: mean {o['mean']:.5f} rad, max {o['max']:.5f} rad")
+        lines.append(
+            f"  orientation error vs start: mean {o['mean']:.5f} rad, max {o['max']:.5f} rad"
+        )
         s = summary["solve_time_us"]
         lines.append(f"  daqp solve time: p50 {s['p50']:.1f} µs, p99 {s['p99']:.1f} µs")
         lines.append(f"  solver status: {summary['status_counts']}")
@@ -85,9 +90,16 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("exercise", help="exercise name (see `scanguide exercises`) or a .toml path")
     run.add_argument("--seconds", type=_seconds, default=None, help="simulated seconds")
     run.add_argument("--seed", type=_seed, default=None, help="operator seed (tremor)")
-    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                     help="override a key of the exercise, e.g. fixtures.lateral_line.eps=0.001")
-    run.add_argument("--out", default=None, metavar="DIR", help="write DIR/trace.csv and DIR/summary.json")
+    run.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a key of the exercise, e.g. fixtures.lateral_line.eps=0.001",
+    )
+    run.add_argument(
+        "--out", default=None, metavar="DIR", help="write DIR/trace.csv and DIR/summary.json"
+    )
     run.set_defaults(func=_cmd_run)
     bench = sub.add_parser("bench", help="run the benchmarks and print JSON")
     bench.add_argument("--quick", action="store_true", help="fewer samples (for smoke tests)")

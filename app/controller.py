@@ -146,6 +146,10 @@ class Controller:
         self._jacp = np.zeros((3, nv))
         self._jacr = np.zeros((3, nv))
         self._site_ids: dict[str, int] = {}
+        self._bounds_cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._no_rows = np.zeros((0, nv))
+        self._eye = np.eye(nv)
+        self._no_h = np.zeros(0)
         for fixture in self.fixtures:
             self._site_ids[fixture.frame] = site_id(model, fixture.frame)
 
@@ -178,26 +182,82 @@ class Controller:
         error, jacobian = task._error_and_jacobian(self.configuration)
         # mink drives J Δq toward −gain·e; our gain is K·Δt, then each part is clipped.
         dx_d = error * -min(prm.gain * prm.dt, 1.0)
-        for part, limit in ((slice(0, 3), prm.max_linear_speed), (slice(3, 6), prm.max_angular_speed)):
+        for part, limit in (
+            (slice(0, 3), prm.max_linear_speed),
+            (slice(3, 6), prm.max_angular_speed),
+        ):
             norm = math.sqrt(float(dx_d[part] @ dx_d[part]))
             if norm > limit * prm.dt:
                 dx_d[part] *= limit * prm.dt / norm
         cost = task.cost
         WJ = cost[:, None] * jacobian
-        H = WJ.T @ WJ
-        H.flat[:: self.model.nv + 1] += prm.damping
+        H = WJ.T @ WJ + prm.damping * self._eye
         f = -(cost * dx_d) @ WJ
         return H, f
 
     def _joint_box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Simple bounds on Δq [rad]: joint position limits (as mink's) and speed limits."""
         prm = self.params
         step = prm.joint_speed_limit * prm.dt
-        upper = np.minimum(step, prm.position_limit_gain * (self._q_upper - q))
-        lower = np.maximum(-step, prm.position_limit_gain * (self._q_lower - q))
-        # Outside a limit (never expected) the box must still contain 0: only moving back in.
-        return np.minimum(lower, 0.0), np.maximum(upper, 0.0)
+        gain = prm.position_limit_gain
+        upper = np.clip(gain * (self._q_upper - q), 0.0, step)
+        lower = np.clip(gain * (self._q_lower - q), -step, 0.0)
+        # Clipping at 0 keeps Δq = 0 feasible even outside a limit (never expected).
+        return lower, upper
 
-    def step(self, q: np.ndarray, target_position: np.ndarray, target_wxyz: np.ndarray) -> StepResult:
+    def _bounds(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Reusable daqp bound and sense arrays for nv simple bounds and m soft rows."""
+        if self._bounds_cache is None or len(self._bounds_cache[2]) != self.model.nv + m:
+            sense = np.zeros(self.model.nv + m, dtype=np.int32)
+            sense[self.model.nv :] = 8  # soft
+            bupper = np.full(self.model.nv + m, _INF)
+            self._bounds_cache = (bupper, np.zeros(self.model.nv + m), sense)
+        return self._bounds_cache
+
+    def _fixture_rows(
+        self,
+    ) -> tuple[np.ndarray, np.ndarray, list[tuple[str, int]], dict[str, float], dict[str, float]]:
+        """Every enabled fixture's rows on Δq.
+
+        Returns:
+            (A, h, (fixture name, row count) in row order, errors, violations).
+        """
+        data = self.configuration.data
+        xpos, xmat = data.site_xpos, data.site_xmat
+        jacobians: dict[str, np.ndarray] = {}
+        blocks_A: list[np.ndarray] = []
+        blocks_h: list[np.ndarray] = []
+        owners: list[tuple[str, int]] = []
+        errors: dict[str, float] = {}
+        violations: dict[str, float] = {}
+        recovery = self.params.recovery_speed * self.params.dt
+        for fixture in self.fixtures:
+            if not fixture.enabled:
+                continue
+            sid = self._site_ids[fixture.frame]
+            p = xpos[sid]
+            R = xmat[sid].reshape(3, 3)
+            Hx, hx = fixture.rows(p, R)
+            J = jacobians.get(fixture.frame)
+            if J is None:
+                J = jacobians[fixture.frame] = self.frame_jacobian(fixture.frame)
+            blocks_A.append(Hx @ J)
+            # Bounded return: when violated by more than one recovery step, relax the whole
+            # fixture uniformly (a larger ε) so that its worst row asks for exactly one step.
+            worst = hx.max()
+            blocks_h.append(hx - (worst - recovery) if worst > recovery else hx)
+            owners.append((fixture.name, len(hx)))
+            err = fixture.error(p, R)
+            tolerance = fixture.tolerance
+            errors[fixture.name] = err
+            violations[fixture.name] = err - tolerance if err > tolerance else 0.0
+        if not blocks_A:
+            return self._no_rows, self._no_h, owners, errors, violations
+        return np.concatenate(blocks_A), np.concatenate(blocks_h), owners, errors, violations
+
+    def step(
+        self, q: np.ndarray, target_position: np.ndarray, target_wxyz: np.ndarray
+    ) -> StepResult:
         """Solve one control cycle.
 
         Args:
@@ -219,46 +279,13 @@ class Controller:
         H, f = self._objective(target_position, target_wxyz)
         lower, upper = self._joint_box(q)
 
-        data = self.configuration.data
-        rows_A: list[np.ndarray] = []
-        rows_h: list[np.ndarray] = []
-        owners: list[str] = []
-        errors: dict[str, float] = {}
-        violations: dict[str, float] = {}
-        jacobians: dict[str, np.ndarray] = {}
-        recovery = self.params.recovery_speed * self.params.dt
-        for fixture in self.fixtures:
-            if not fixture.enabled:
-                continue
-            sid = self._site_ids[fixture.frame]
-            p = data.site_xpos[sid]
-            R = data.site_xmat[sid].reshape(3, 3)
-            Hx, hx = fixture.rows(p, R)
-            J = jacobians.get(fixture.frame)
-            if J is None:
-                J = jacobians[fixture.frame] = self.frame_jacobian(fixture.frame)
-            rows_A.append(Hx @ J)
-            # Bounded return: when violated by more than one recovery step, relax the whole
-            # fixture uniformly (a larger ε) so its worst row asks for exactly one step.
-            worst = float(hx.max()) if len(hx) else 0.0
-            rows_h.append(hx - (worst - recovery) if worst > recovery else hx)
-            owners.extend([fixture.name] * len(hx))
-            err = float(fixture.error(p, R))
-            errors[fixture.name] = err
-            violations[fixture.name] = max(0.0, err - fixture.tolerance)
-
+        A, h_rows, owners, errors, violations = self._fixture_rows()
         nv = self.model.nv
-        if rows_A:
-            A = np.vstack(rows_A)
-            h_rows = np.concatenate(rows_h)
-        else:
-            A = np.zeros((0, nv))
-            h_rows = np.zeros(0)
         m = len(h_rows)
-        bupper = np.concatenate((upper, np.full(m, _INF)))
-        blower = np.concatenate((lower, h_rows))
-        sense = np.zeros(nv + m, dtype=np.int32)
-        sense[nv:] = 8
+        bupper, blower, sense = self._bounds(m)
+        bupper[:nv] = upper
+        blower[:nv] = lower
+        blower[nv:] = h_rows
         t0 = time.perf_counter()
         x, _, exitflag, info = daqp.solve(
             H, f, A, bupper, blower, sense, rho_soft=self.params.rho_soft
@@ -275,21 +302,27 @@ class Controller:
             status = "fallback" if exitflag > 0 else "failed"
             m = 0
         dq = np.asarray(x, dtype=float)
-        if status == "failed" or not np.all(np.isfinite(dq)):
+        if status == "failed" or not math.isfinite(float(dq.sum())):
             dq = np.zeros(nv)
             status = "failed"
-        active: list[str] = []
+        active: tuple[str, ...] = ()
         if m:
-            slack = A @ dq - h_rows
-            tol = 1e-9 + 1e-6 * np.abs(h_rows)
-            for name in dict.fromkeys(owners[i] for i in np.flatnonzero(slack <= tol)):
-                active.append(name)
+            # daqp's working set: rows with a non-zero multiplier are at their bound.
+            at_bound = info["lam"][nv:] != 0.0
+            if at_bound.any():
+                names = []
+                start = 0
+                for name, count in owners:
+                    if at_bound[start : start + count].any():
+                        names.append(name)
+                    start += count
+                active = tuple(names)
         return StepResult(
             dq=dq,
             status=status,
             errors=errors,
             violations=violations,
-            active=tuple(active),
+            active=active,
             solve_time=solve_time,
             iterations=int(info.get("iterations", 0)),
         )

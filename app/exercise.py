@@ -167,10 +167,14 @@ def validate(raw: Mapping[str, Any], source: str) -> Exercise:
             )
         if key == "weights":
             if not isinstance(value, list) or len(value) != 6:
-                raise ExerciseError(f"{source}: controller.weights: expected 6 numbers, got {value!r}")
+                raise ExerciseError(
+                    f"{source}: controller.weights: expected 6 numbers, got {value!r}"
+                )
             for i, w in enumerate(value):
                 if _number(source, f"controller.weights[{i}]", w, positive=False) < 0:
-                    raise ExerciseError(f"{source}: controller.weights[{i}]: must be ≥ 0, got {w!r}")
+                    raise ExerciseError(
+                        f"{source}: controller.weights[{i}]: must be ≥ 0, got {w!r}"
+                    )
         else:
             _number(source, f"controller.{key}", value)
     fixtures = raw.get("fixtures", [])

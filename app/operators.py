@@ -26,6 +26,7 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import mujoco
 import numpy as np
 
 from app.errors import ExerciseError, InvalidPoseError, UnknownNameError
@@ -194,43 +195,31 @@ def _check_time(t: float) -> float:
 
 
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a ⊗ b`` of two wxyz quaternions."""
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
+    """Hamilton product ``a ⊗ b`` of two wxyz quaternions (MuJoCo's)."""
+    out = np.empty(4)
+    mujoco.mju_mulQuat(out, a, b)
+    return out
 
 
 def _quat_conj(q: np.ndarray) -> np.ndarray:
     """Conjugate (inverse for unit quaternions) of a wxyz quaternion."""
-    return np.array([q[0], -q[1], -q[2], -q[3]])
+    out = np.empty(4)
+    mujoco.mju_negQuat(out, q)
+    return out
 
 
 def _quat_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
     """Unit wxyz quaternion of a rotation vector (rad)."""
-    angle = float(np.linalg.norm(rotvec))
-    half = 0.5 * angle
-    # sin(half)/angle, with its series near 0 to stay accurate.
-    scale = 0.5 - angle * angle / 48.0 if angle < 1e-6 else math.sin(half) / angle
-    return np.array([math.cos(half), *(scale * rotvec)])
+    out = np.array([1.0, 0.0, 0.0, 0.0])
+    mujoco.mju_quatIntegrate(out, np.asarray(rotvec, dtype=float), 1.0)
+    return out
 
 
 def _rotvec_from_quat(q: np.ndarray) -> np.ndarray:
     """Rotation vector (rad, angle in [0, π]) of a unit wxyz quaternion."""
-    if q[0] < 0.0:
-        q = -q
-    vector = q[1:]
-    sin_half = float(np.linalg.norm(vector))
-    angle = 2.0 * math.atan2(sin_half, float(q[0]))
-    if sin_half < 1e-12:
-        return 2.0 * vector  # small-angle limit
-    return (angle / sin_half) * vector
+    out = np.empty(3)
+    mujoco.mju_quat2Vel(out, q if q[0] >= 0.0 else -q, 1.0)
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -252,9 +241,17 @@ class HandlePose:
     wxyz: np.ndarray
 
     def __post_init__(self) -> None:
-        """Store read-only float copies; raise InvalidPoseError on malformed input."""
+        """Store float copies; raise InvalidPoseError on malformed input."""
         object.__setattr__(self, "position", _pose_position(self.position, "HandlePose.position"))
         object.__setattr__(self, "wxyz", _pose_quaternion(self.wxyz, "HandlePose.wxyz"))
+
+    @classmethod
+    def _trusted(cls, position: np.ndarray, wxyz: np.ndarray) -> HandlePose:
+        """A pose from values this module computed itself: skips validation (500 Hz path)."""
+        pose = object.__new__(cls)
+        object.__setattr__(pose, "position", position)
+        object.__setattr__(pose, "wxyz", wxyz)
+        return pose
 
 
 @dataclass(frozen=True)
@@ -523,7 +520,7 @@ class _Perturbed(Operator):
             InvalidPoseError: If ``t`` is not a finite number ≥ 0.
         """
         nominal = self.nominal_pose(t)
-        return HandlePose(position=nominal.position + self.perturbation(t), wxyz=nominal.wxyz)
+        return HandlePose._trusted(nominal.position + self.perturbation(t), nominal.wxyz.copy())
 
 
 class StaticOperator(_Perturbed):
@@ -707,15 +704,15 @@ class WaypointOperator(_Perturbed):
         t = _check_time(t)
         index = bisect.bisect_right(self._starts, t) - 1
         if index < 0:
-            return HandlePose(position=self._start.position, wxyz=self._start.wxyz)
+            return HandlePose._trusted(self._start.position.copy(), self._start.wxyz.copy())
         segment = self._segments[index]
         elapsed = t - segment.t_start
         if elapsed >= segment.length:
-            return HandlePose(position=segment.p1, wxyz=segment.q1)
+            return HandlePose._trusted(segment.p1.copy(), segment.q1.copy())
         s = elapsed / segment.length
         position = (1.0 - s) * segment.p0 + s * segment.p1
         wxyz = _quat_mul(segment.q0, _quat_from_rotvec(s * segment.rotvec))
-        return HandlePose(position=position, wxyz=wxyz)
+        return HandlePose._trusted(position, wxyz)
 
 
 # --------------------------------------------------------------------------------------------

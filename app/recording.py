@@ -85,7 +85,9 @@ def summarize(
     summary: dict[str, Any] = {"exercise": exercise, "steps": int(len(data))}
     if len(data) == 0:
         return summary
-    sim_time = float(data[-1, 0] - data[0, 0]) + (float(data[1, 0] - data[0, 0]) if len(data) > 1 else 0.0)
+    sim_time = float(data[-1, 0] - data[0, 0]) + (
+        float(data[1, 0] - data[0, 0]) if len(data) > 1 else 0.0
+    )
     fixtures: dict[str, Any] = {}
     for name in recorder.fixture_names:
         err = data[:, cols.index(f"{name}_error")]
@@ -106,7 +108,9 @@ def summarize(
     summary["step_time_us"] = {f"p{p}": float(np.percentile(step, p)) for p in (50, 90, 99)}
     status = data[:, cols.index("status")].astype(int)
     summary["status_counts"] = {
-        name: int(np.sum(status == code)) for name, code in STATUS_CODES.items() if np.any(status == code)
+        name: int(np.sum(status == code))
+        for name, code in STATUS_CODES.items()
+        if np.any(status == code)
     }
     summary["sim_time_s"] = sim_time
     summary["wall_time_s"] = wall_time

@@ -62,7 +62,9 @@ class Session:
             try:
                 fixtures.append(make_fixture(spec))
             except (FixtureParameterError, UnknownNameError) as exc:
-                raise ExerciseError(f"{exercise.source}: fixtures.{spec.get('name')}: {exc}") from None
+                raise ExerciseError(
+                    f"{exercise.source}: fixtures.{spec.get('name')}: {exc}"
+                ) from None
         self.sim = Simulation(model, control_rate=exercise.control_rate)
         try:
             self.controller = Controller(
@@ -78,14 +80,18 @@ class Session:
         self.start_wxyz = _wxyz(R_start)
         try:
             self.operator: Operator | None = make_operator(
-                exercise.operator, start_position=p_start, start_wxyz=self.start_wxyz, seed=self.seed
+                exercise.operator,
+                start_position=p_start,
+                start_wxyz=self.start_wxyz,
+                seed=self.seed,
             )
         except (InvalidPoseError, UnknownNameError) as exc:
             raise ExerciseError(f"{exercise.source}: operator: {exc}") from None
         self._handle = HandlePose(position=p_start.copy(), wxyz=self.start_wxyz.copy())
         self._velocity: tuple[np.ndarray, np.ndarray] | None = None
         self._t_operator = 0.0
-        self.recorder = Recorder([f.name for f in fixtures])
+        self._fixture_names = [f.name for f in fixtures]
+        self.recorder = Recorder(self._fixture_names)
         self._wall_time = 0.0
         self._last: StepResult | None = None
 
@@ -127,16 +133,22 @@ class Session:
         self._velocity = None
         self._handle = HandlePose(position=p.copy(), wxyz=q.copy())
 
-    def set_velocity(self, linear: np.ndarray, angular: np.ndarray = np.zeros(3)) -> None:
+    def set_velocity(self, linear: np.ndarray, angular: np.ndarray | None = None) -> None:
         """Move the handle at a velocity: linear [m/s] and angular [rad/s], world frame.
 
         Raises:
             InvalidPoseError: Non-finite values; nothing changes.
         """
         v = np.asarray(linear, dtype=float)
-        w = np.asarray(angular, dtype=float)
-        if v.shape != (3,) or w.shape != (3,) or not (np.all(np.isfinite(v)) and np.all(np.isfinite(w))):
-            raise InvalidPoseError(f"velocity must be two finite 3-vectors, got {linear!r}, {angular!r}")
+        w = np.zeros(3) if angular is None else np.asarray(angular, dtype=float)
+        if (
+            v.shape != (3,)
+            or w.shape != (3,)
+            or not (np.all(np.isfinite(v)) and np.all(np.isfinite(w)))
+        ):
+            raise InvalidPoseError(
+                f"velocity must be two finite 3-vectors, got {linear!r}, {angular!r}"
+            )
         self.operator = None
         self._velocity = (v.copy(), w.copy())
 
@@ -177,11 +189,11 @@ class Session:
         wxyz = _wxyz(R)
         force = self.sim.probe_contact_force()
         self.sim.step(result.dq)
-        row: list[float] = [t, *q, *p, *wxyz, force]
-        for fixture in self.controller.fixtures:
-            row.append(result.errors.get(fixture.name, 0.0))
-            row.append(result.violations.get(fixture.name, 0.0))
-        row += [STATUS_CODES[result.status], result.solve_time, time.perf_counter() - t_start]
+        row = [t, *q.tolist(), *p.tolist(), *wxyz.tolist(), force]
+        errors, violations = result.errors, result.violations
+        for name in self._fixture_names:
+            row += (errors.get(name, 0.0), violations.get(name, 0.0))
+        row += (STATUS_CODES[result.status], result.solve_time, time.perf_counter() - t_start)
         self.recorder.append(tuple(row))
         self._last = result
         self._wall_time += time.perf_counter() - t_start

@@ -11,18 +11,15 @@ import numpy as np
 from .errors import InvalidPoseError
 from .model import FOOTPRINT_GEOM
 
-#: Joint servo gains, UR5-like (stiff joint servos on top of gravity/Coriolis compensation).
-DEFAULT_KP = np.array([4000.0, 4000.0, 4000.0, 800.0, 800.0, 800.0])  # [N m/rad]
-DEFAULT_KD = np.array([120.0, 120.0, 120.0, 16.0, 16.0, 16.0])  # [N m s/rad]
-
 
 class Simulation:
     """MuJoCo physics of the arm, stepped one control cycle at a time.
 
-    The joint servo is UR-style: the controller sends a joint increment Δq for the next control
-    period; each physics substep tracks the ramp q_meas + Δq·s/N with
-    τ = Kp (q_ref − q) + Kd (Δq/Δt − q̇) + c(q, q̇)  (c: gravity and Coriolis from the model),
-    clipped to the actuators' torque limits (UR5: 150 N m on joints 1–3, 28 N m on the wrist).
+    The joint servo is UR-style (servoj): the controller sends a joint increment Δq for the next
+    control period, and the scene's position servos track the increment with velocity feed-forward,
+    τ = Kp (q_meas + Δq/2 − q) + Kv (Δq/Δt − q̇) + g(q), clipped to UR's torque limits. The
+    feed-forward goes through the set point: ctrl = q_meas + Δq/2 + (Kv/Kp)·Δq/Δt. The servo law
+    runs inside MuJoCo (gains, limits and gravity compensation are in the MJCF).
 
     Args:
         model: MuJoCo model (its `opt.timestep` is the physics step).
@@ -34,8 +31,6 @@ class Simulation:
         model: mujoco.MjModel,
         *,
         control_rate: float = 500.0,
-        kp: np.ndarray = DEFAULT_KP,
-        kd: np.ndarray = DEFAULT_KD,
     ) -> None:
         if not np.isfinite(control_rate) or control_rate <= 0:
             raise ValueError(f"control_rate must be a finite number > 0 Hz, got {control_rate!r}")
@@ -49,10 +44,10 @@ class Simulation:
         self.data = mujoco.MjData(model)
         self.substeps = int(round(substeps))
         self.control_dt = self.substeps * model.opt.timestep
-        self.kp = np.asarray(kp, dtype=float)
-        self.kd = np.asarray(kd, dtype=float)
-        self._torque_low = model.actuator_ctrlrange[:, 0].copy()
-        self._torque_high = model.actuator_ctrlrange[:, 1].copy()
+        kp = model.actuator_gainprm[:, 0]
+        kv = -model.actuator_biasprm[:, 2]
+        # Set-point lead that turns the servo's damping into velocity feed-forward, [s].
+        self._lead = kv / kp / self.control_dt
         self._footprint = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, FOOTPRINT_GEOM)
         self._force6 = np.zeros(6)
 
@@ -82,14 +77,9 @@ class Simulation:
 
     def step(self, dq: np.ndarray) -> None:
         """Track the joint increment dq [rad] over one control period."""
-        data = self.data
-        q_start = data.qpos.copy()
-        qdot_ref = dq / self.control_dt
-        for s in range(1, self.substeps + 1):
-            q_ref = q_start + dq * (s / self.substeps)
-            tau = self.kp * (q_ref - data.qpos) + self.kd * (qdot_ref - data.qvel) + data.qfrc_bias
-            np.clip(tau, self._torque_low, self._torque_high, out=data.ctrl)
-            mujoco.mj_step(self.model, data)
+        # Set point at mid-period: moving exactly at Δq/Δt, the position error averages to zero.
+        self.data.ctrl[:] = self.data.qpos + dq * (0.5 + self._lead)
+        mujoco.mj_step(self.model, self.data, nstep=self.substeps)
 
     def site_pose(self, site: int) -> tuple[np.ndarray, np.ndarray]:
         """(position [m], rotation matrix) of a site in the world frame, copies."""

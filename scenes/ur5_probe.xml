@@ -6,8 +6,8 @@
   zeros and positive directions are the UR controller's, so a trajectory recorded here replays on a
   real UR5. The world frame is UR's `base` frame (the DH base); `base_link` (ROS) is turned pi about z.
   Masses are UR's published link masses; inertias are those of cylinders of the link's size.
-  Actuators are torque motors with UR's torque limits (150 N m joints 1-3, 28 N m wrists); the
-  joint servo law (PD + gravity/Coriolis compensation) is in app/simulation.py.
+  Actuators are position servos with UR's torque limits (150 N m joints 1-3, 28 N m wrists) and
+  gravity compensation (gravcomp on every arm body, delivered through the actuators).
   Only the probe collides (with the phantoms and the table); the arm links never collide.
 -->
 <mujoco model="ur5_probe">
@@ -19,7 +19,7 @@
   </visual>
 
   <default>
-    <joint armature="0.1" damping="1" range="-6.283185 6.283185"/>
+    <joint armature="0.1" damping="1" range="-6.283185 6.283185" actuatorgravcomp="true"/>
     <geom contype="0" conaffinity="0" density="0"/>
     <default class="link">
       <geom type="capsule" rgba="0.62 0.65 0.70 1"/>
@@ -63,38 +63,38 @@
           quat="0.7071068 0 0.7071068 0" size="0.2 0.08"/>
     <site name="phantom_curved_top" pos="-0.45 0.22 0.100" size="0.002"/>
 
-    <body name="base" pos="0 0 0">
+    <body name="base" pos="0 0 0" gravcomp="1">
       <site name="base" size="0.001"/>
-      <body name="base_link" quat="0 0 0 1">
+      <body name="base_link" gravcomp="1" quat="0 0 0 1">
         <geom class="joint_housing" size="0.075 0.04" pos="0 0 0.04"/>
-        <body name="shoulder_link" pos="0 0 0.089159">
+        <body name="shoulder_link" gravcomp="1" pos="0 0 0.089159">
           <joint name="shoulder_pan_joint" axis="0 0 1"/>
           <inertial pos="0 0 0" mass="3.7" diaginertia="0.010267 0.010267 0.00666"/>
           <geom class="joint_housing" size="0.06 0.075" pos="0 0 0"/>
-          <body name="upper_arm_link" pos="0 0.13585 0" quat="0.7071068 0 0.7071068 0">
+          <body name="upper_arm_link" gravcomp="1" pos="0 0.13585 0" quat="0.7071068 0 0.7071068 0">
             <joint name="shoulder_lift_joint" axis="0 1 0"/>
             <inertial pos="0 0 0.2125" mass="8.393" diaginertia="0.133886 0.133886 0.0151074"/>
             <geom class="joint_housing" size="0.06 0.07" quat="0.7071068 0.7071068 0 0"/>
             <geom class="link" size="0.05" fromto="0 0 0.03 0 0 0.40"/>
-            <body name="forearm_link" pos="0 -0.1197 0.425">
+            <body name="forearm_link" gravcomp="1" pos="0 -0.1197 0.425">
               <joint name="elbow_joint" axis="0 1 0" range="-3.141593 3.141593"/>
               <inertial pos="0 0 0.19613" mass="2.33" diaginertia="0.0311796 0.0311796 0.004095"/>
               <geom class="joint_housing" size="0.05 0.06" quat="0.7071068 0.7071068 0 0"/>
               <geom class="link" size="0.04" fromto="0 0 0.03 0 0 0.37"/>
-              <body name="wrist_1_link" pos="0 0 0.39225" quat="0.7071068 0 0.7071068 0">
+              <body name="wrist_1_link" gravcomp="1" pos="0 0 0.39225" quat="0.7071068 0 0.7071068 0">
                 <joint name="wrist_1_joint" class="wrist" axis="0 1 0"/>
                 <inertial pos="0 0.093 0" mass="1.219" diaginertia="0.0025599 0.0025599 0.0021942"/>
                 <geom class="joint_housing" size="0.04 0.06" quat="0.7071068 0.7071068 0 0"/>
-                <body name="wrist_2_link" pos="0 0.093 0">
+                <body name="wrist_2_link" gravcomp="1" pos="0 0.093 0">
                   <joint name="wrist_2_joint" class="wrist" axis="0 0 1"/>
                   <inertial pos="0 0 0.09465" mass="1.219" diaginertia="0.0025599 0.0025599 0.0021942"/>
                   <geom class="joint_housing" size="0.04 0.05" pos="0 0 0.03"/>
-                  <body name="wrist_3_link" pos="0 0 0.09465">
+                  <body name="wrist_3_link" gravcomp="1" pos="0 0 0.09465">
                     <joint name="wrist_3_joint" class="wrist" axis="0 1 0"/>
                     <inertial pos="0 0.0712 0" mass="0.1879" diaginertia="0.000132 0.000132 0.0001922"/>
                     <geom class="joint_housing" size="0.04 0.03" pos="0 0.05 0" quat="0.7071068 0.7071068 0 0"/>
                     <!-- Tool flange (UR tool0): z out of the flange. -->
-                    <body name="probe" pos="0 0.0823 0" quat="0.7071068 -0.7071068 0 0">
+                    <body name="probe" gravcomp="1" pos="0 0.0823 0" quat="0.7071068 -0.7071068 0 0">
                       <site name="flange" size="0.003"/>
                       <!-- Linear probe: handle, then a head whose 40 x 10 mm footprint is at z = 0.12 m.
                            Probe frame = flange frame: z along the beam into tissue, x along the array. -->
@@ -123,12 +123,15 @@
     <exclude body1="base" body2="probe"/>
   </contact>
 
+  <!-- Joint servos, UR5-like: position servos (kp [N m/rad], kv [N m s/rad]) with UR's torque
+       limits, and gravity compensation delivered by the actuators (so it counts against the
+       limits). app/simulation.py adds the velocity feed-forward through the set point. -->
   <actuator>
-    <motor name="shoulder_pan" joint="shoulder_pan_joint" ctrlrange="-150 150"/>
-    <motor name="shoulder_lift" joint="shoulder_lift_joint" ctrlrange="-150 150"/>
-    <motor name="elbow" joint="elbow_joint" ctrlrange="-150 150"/>
-    <motor name="wrist_1" joint="wrist_1_joint" ctrlrange="-28 28"/>
-    <motor name="wrist_2" joint="wrist_2_joint" ctrlrange="-28 28"/>
-    <motor name="wrist_3" joint="wrist_3_joint" ctrlrange="-28 28"/>
+    <position name="shoulder_pan" joint="shoulder_pan_joint" kp="4000" kv="120" forcerange="-150 150"/>
+    <position name="shoulder_lift" joint="shoulder_lift_joint" kp="4000" kv="120" forcerange="-150 150"/>
+    <position name="elbow" joint="elbow_joint" kp="4000" kv="120" forcerange="-150 150"/>
+    <position name="wrist_1" joint="wrist_1_joint" kp="800" kv="16" forcerange="-28 28"/>
+    <position name="wrist_2" joint="wrist_2_joint" kp="800" kv="16" forcerange="-28 28"/>
+    <position name="wrist_3" joint="wrist_3_joint" kp="800" kv="16" forcerange="-28 28"/>
   </actuator>
 </mujoco>

@@ -60,12 +60,18 @@ def test_no_fixtures_equals_mink_solve_ik(model: mujoco.MjModel, gain: float, re
         p, wxyz = _tip_pose(model, q)
         target_p, target_wxyz = _perturbed_target(rng, p, wxyz, reach, 10 * reach)
         result = controller.step(q, target_p, target_wxyz)
-        task = mink.FrameTask(TIP_SITE, "site", position_cost=1.0, orientation_cost=1.0,
-                              gain=min(gain * params.dt, 1.0))
+        task = mink.FrameTask(
+            TIP_SITE,
+            "site",
+            position_cost=1.0,
+            orientation_cost=1.0,
+            gain=min(gain * params.dt, 1.0),
+        )
         task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(target_wxyz), target_p))
         configuration.update(q)
-        v = mink.solve_ik(configuration, [task], params.dt, "daqp", damping=params.damping,
-                          limits=limits)
+        v = mink.solve_ik(
+            configuration, [task], params.dt, "daqp", damping=params.damping, limits=limits
+        )
         np.testing.assert_allclose(result.dq, v * params.dt, atol=1e-6, rtol=0)
         assert result.status == "optimal"
         saturated += int(np.any(np.abs(result.dq) >= params.joint_speed_limit * params.dt - 1e-9))
@@ -139,7 +145,7 @@ def test_start_off_the_line_returns_at_bounded_speed(model: mujoco.MjModel) -> N
     controller = Controller(model, params=params, fixtures=[line])
     q = Q_WORK.copy()
     previous = np.inf
-    for k in range(1000):
+    for k in range(1000):  # noqa: B007 (k is read after the loop)
         result = controller.step(q, p, wxyz)  # The hand stays where the probe started.
         q = q + result.dq
         violation = result.violations["line"]

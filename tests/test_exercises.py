@@ -68,8 +68,10 @@ def test_rcm_pivot_axis_through_the_point(runs: dict[str, Session]) -> None:
 def test_curve_follow_error_against_the_spline(runs: dict[str, Session]) -> None:
     session = runs["curve_follow"]
     tip = session.summary()["fixtures"]["tip_curve"]["error"]
-    print(f"curve_follow tip-to-spline error: {tip['mean'] / MM:.4f} ± {tip['std'] / MM:.4f} mm, "
-          f"max {tip['max'] / MM:.4f} mm")
+    print(
+        f"curve_follow tip-to-spline error: {tip['mean'] / MM:.4f} ± {tip['std'] / MM:.4f} mm, "
+        f"max {tip['max'] / MM:.4f} mm"
+    )
     assert tip["mean"] <= 0.05 * MM
     assert tip["max"] <= 0.25 * MM
     # At 10 mm/s, and all the way to the end of the curve.

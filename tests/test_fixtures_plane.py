@@ -22,7 +22,11 @@ def _case(seed: int, mode: str) -> tuple[PlaneFixture, np.ndarray, np.ndarray, n
     point = rng.uniform(-0.5, 0.5, size=3)
     eps = float(rng.uniform(1e-4, 5e-3))
     fx = PlaneFixture(
-        "pl", "probe_tip", point=point, normal=normal, mode=mode,  # type: ignore[arg-type]
+        "pl",
+        "probe_tip",
+        point=point,
+        normal=normal,
+        mode=mode,  # type: ignore[arg-type]
         eps=eps if mode == "within" else None,
     )
     n = normal / np.linalg.norm(normal)
@@ -71,7 +75,12 @@ def test_violated_start_is_brought_back(mode: str, seed: int) -> None:
 
 def test_errors_and_rows() -> None:
     above = PlaneFixture("floor", "probe_tip", point=[0, 0, 0.1], normal=[0, 0, 2])
-    assert above.params() == {"point": [0, 0, 0.1], "normal": [0, 0, 1], "mode": "above", "eps": None}
+    assert above.params() == {
+        "point": [0, 0, 0.1],
+        "normal": [0, 0, 1],
+        "mode": "above",
+        "eps": None,
+    }
     assert above.error(np.array([0, 0, 0.08]), np.eye(3)) == pytest.approx(0.02)
     assert above.error(np.array([0, 0, 0.3]), np.eye(3)) == 0.0
     assert above.signed_distance(np.array([0, 0, 0.08])) == pytest.approx(-0.02)
@@ -79,7 +88,9 @@ def test_errors_and_rows() -> None:
     H, h = above.rows(np.array([1.0, 2.0, 0.08]), np.eye(3))
     np.testing.assert_allclose(H, [[0, 0, 1, 0, 0, 0]])
     np.testing.assert_allclose(h, [0.02])
-    within = PlaneFixture("slab", "probe_tip", point=[0, 0, 0], normal=[0, 0, 1], mode="within", eps=1e-3)
+    within = PlaneFixture(
+        "slab", "probe_tip", point=[0, 0, 0], normal=[0, 0, 1], mode="within", eps=1e-3
+    )
     H, h = within.rows(np.array([0, 0, 0.0004]), np.eye(3))
     np.testing.assert_allclose(H[:, :3], [[0, 0, 1], [0, 0, -1]])
     np.testing.assert_allclose(h, [-1e-3 - 4e-4, -1e-3 + 4e-4])

@@ -28,7 +28,12 @@ def _random_case(seed: int) -> tuple[PointFixture, np.ndarray, np.ndarray, np.nd
     eps = float(rng.uniform(1e-4, 5e-3))
     point = rng.uniform(-0.5, 0.5, size=3)
     fx = PointFixture(
-        "pt", "probe_tip", point=point, eps=eps, n=int(rng.integers(3, 10)), m=int(rng.integers(3, 8))
+        "pt",
+        "probe_tip",
+        point=point,
+        eps=eps,
+        n=int(rng.integers(3, 10)),
+        m=int(rng.integers(3, 8)),
     )
     p = point + _ball(rng, eps)
     R = Rotation.random(random_state=rng).as_matrix()
@@ -79,7 +84,13 @@ def test_tolerance_is_the_polyhedron_vertex_radius() -> None:
 
 @pytest.mark.parametrize(
     ("kwargs", "param"),
-    [({"n": 2}, "n"), ({"m": 2}, "m"), ({"m": 4.0}, "m"), ({"eps": 0}, "eps"), ({"point": [1]}, "point")],
+    [
+        ({"n": 2}, "n"),
+        ({"m": 2}, "m"),
+        ({"m": 4.0}, "m"),
+        ({"eps": 0}, "eps"),
+        ({"point": [1]}, "point"),
+    ],
 )
 def test_constructor_rejects_bad_values(kwargs: dict[str, object], param: str) -> None:
     args: dict[str, object] = {"point": [0, 0, 0], "eps": 1e-3}

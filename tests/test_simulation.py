@@ -53,7 +53,7 @@ def test_servo_tracks_a_joint_ramp() -> None:
     for _ in range(250):
         sim.step(dq)
     # Increments, not absolute targets, are tracked: only the start transient is lost.
-    np.testing.assert_allclose(sim.q, q0 + 250 * dq, atol=0.015)
+    np.testing.assert_allclose(sim.q, q0 + 250 * dq, atol=0.02)
     np.testing.assert_allclose(sim.qdot, -0.5, atol=0.02)
 
 

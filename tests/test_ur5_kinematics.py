@@ -34,11 +34,20 @@ def test_flange_matches_dh_at_random_configurations(model: mujoco.MjModel) -> No
 def test_joint_names_order_ranges_and_masses(model: mujoco.MjModel) -> None:
     assert tuple(model.joint(i).name for i in range(model.njnt)) == UR5_JOINT_NAMES
     np.testing.assert_allclose(model.jnt_range[0], [-2 * np.pi, 2 * np.pi], atol=1e-6)
-    masses = [model.body(n).mass[0] for n in ("shoulder_link", "upper_arm_link", "forearm_link",
-                                                "wrist_1_link", "wrist_2_link", "wrist_3_link")]
+    masses = [
+        model.body(n).mass[0]
+        for n in (
+            "shoulder_link",
+            "upper_arm_link",
+            "forearm_link",
+            "wrist_1_link",
+            "wrist_2_link",
+            "wrist_3_link",
+        )
+    ]
     np.testing.assert_allclose(masses, [3.7, 8.393, 2.33, 1.219, 1.219, 0.1879])
     # UR5 torque limits: 150 N m on the base joints, 28 N m on the wrist.
-    np.testing.assert_allclose(model.actuator_ctrlrange[:, 1], [150, 150, 150, 28, 28, 28])
+    np.testing.assert_allclose(model.actuator_forcerange[:, 1], [150, 150, 150, 28, 28, 28])
 
 
 def test_positive_directions_match_ur_controller(model: mujoco.MjModel) -> None:
@@ -66,6 +75,8 @@ def test_probe_frames(model: mujoco.MjModel) -> None:
     flange = site_id(model, FLANGE_SITE)
     z_tip = data.site_xmat[tip].reshape(3, 3)[:, 2]
     np.testing.assert_allclose(data.site_xpos[tip] - data.site_xpos[shaft], 0.1 * z_tip, atol=1e-12)
-    np.testing.assert_allclose(data.site_xpos[tip] - data.site_xpos[flange], 0.12 * z_tip, atol=1e-12)
+    np.testing.assert_allclose(
+        data.site_xpos[tip] - data.site_xpos[flange], 0.12 * z_tip, atol=1e-12
+    )
     footprint = model.geom("probe_footprint")
     np.testing.assert_allclose(2 * footprint.size[:2], [0.040, 0.010])

@@ -1,0 +1,113 @@
+"""Benchmarks (`scanguide bench`, `make bench`): ratios measured in one run, printed as JSON.
+
+- controller_step_us: our full control step for the `stratus_line` fixture set (line, two
+  directions, plane, joint position and velocity limits), over states recorded from a real run.
+- mink_solve_ik_us: `mink.solve_ik` on the same states with the same pose task and mink's
+  standard limits (ConfigurationLimit, VelocityLimit), solver daqp through qpsolvers.
+  The two are timed interleaved, call by call, so machine noise hits both alike.
+- ratio_median: controller median / mink median (target ≤ 1).
+- realtime_factor: simulated time / wall time of a whole headless `stratus_line` run at 500 Hz.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from typing import Any
+
+import mink
+import numpy as np
+
+from .session import Session
+from .ur5_kinematics import UR5_JOINT_NAMES
+
+
+def _percentiles(samples: list[float]) -> dict[str, float]:
+    values = np.asarray(samples) * 1e6
+    return {"median": float(np.median(values)), "p99": float(np.percentile(values, 99))}
+
+
+def bench_controller_vs_mink(*, repeats: int) -> dict[str, Any]:
+    session = Session.load("stratus_line")
+    states: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    for _ in range(int(session.duration / session.sim.control_dt)):
+        states.append((session.sim.q, session.handle.position.copy(), session.handle.wxyz.copy()))
+        session.step()
+    controller = session.controller
+    params = controller.params
+    configuration = mink.Configuration(session.sim.model)
+    task = mink.FrameTask(
+        "probe_tip",
+        "site",
+        position_cost=1.0,
+        orientation_cost=1.0,
+        gain=min(params.gain * params.dt, 1.0),
+    )
+    limits = [
+        mink.ConfigurationLimit(session.sim.model, gain=params.position_limit_gain),
+        mink.VelocityLimit(
+            session.sim.model, dict.fromkeys(UR5_JOINT_NAMES, params.joint_speed_limit)
+        ),
+    ]
+    ours: list[float] = []
+    theirs: list[float] = []
+    rng = np.random.default_rng(0)
+    picks = rng.integers(0, len(states), size=repeats)
+    for i in picks:
+        q, position, wxyz = states[i]
+        t0 = time.perf_counter()
+        controller.step(q, position, wxyz)
+        t1 = time.perf_counter()
+        configuration.update(q)
+        task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(wxyz), position))
+        mink.solve_ik(
+            configuration, [task], params.dt, "daqp", damping=params.damping, limits=limits
+        )
+        t2 = time.perf_counter()
+        ours.append(t1 - t0)
+        theirs.append(t2 - t1)
+    step = _percentiles(ours)
+    ref = _percentiles(theirs)
+    return {
+        "controller_step_us": step,
+        "mink_solve_ik_us": ref,
+        "ratio_median": step["median"] / ref["median"],
+        "fixture_rows": int(
+            sum(len(f.rows(*_pose(controller, f.frame))[1]) for f in controller.fixtures)
+        ),
+    }
+
+
+def _pose(controller: Any, frame: str) -> tuple[np.ndarray, np.ndarray]:
+    data = controller.configuration.data
+    sid = controller._site_ids[frame]
+    return data.site_xpos[sid], data.site_xmat[sid].reshape(3, 3)
+
+
+def bench_realtime(name: str) -> float:
+    session = Session.load(name)
+    t0 = time.perf_counter()
+    session.run()
+    wall = time.perf_counter() - t0
+    return session.duration / wall
+
+
+def run_benchmarks(*, quick: bool = False) -> dict[str, Any]:
+    """Run every benchmark and return one JSON-able dict."""
+    result: dict[str, Any] = {
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+        }
+    }
+    result.update(bench_controller_vs_mink(repeats=300 if quick else 5000))
+    result["realtime_factor"] = bench_realtime("stratus_line")
+    if not quick:
+        result["realtime_factor_by_exercise"] = {
+            name: bench_realtime(name)
+            for name in ("curve_follow", "rcm_pivot", "plane_guard", "free")
+        }
+    return result
