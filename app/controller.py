@@ -146,9 +146,9 @@ class Controller:
         self._jacp = np.zeros((3, nv))
         self._jacr = np.zeros((3, nv))
         self._site_ids: dict[str, int] = {}
+        self._frame_views: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._bounds_cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._no_rows = np.zeros((0, nv))
-        self._eye = np.eye(nv)
         self._no_h = np.zeros(0)
         for fixture in self.fixtures:
             self._site_ids[fixture.frame] = site_id(model, fixture.frame)
@@ -158,6 +158,23 @@ class Controller:
         sid = site_id(self.model, fixture.frame)
         self._site_ids[fixture.frame] = sid
         self.fixtures.append(fixture)
+
+    def frame_pose(self, frame: str) -> tuple[np.ndarray, np.ndarray]:
+        """(position [m], rotation matrix) of a site at the last configuration.
+
+        Read-only views into the kinematics workspace, refreshed by every `step`.
+        """
+        views = self._frame_views.get(frame)
+        if views is None:
+            sid = self._site_ids.get(frame)
+            if sid is None:
+                sid = self._site_ids[frame] = site_id(self.model, frame)
+            data = self.configuration.data
+            views = self._frame_views[frame] = (
+                data.site_xpos[sid],
+                data.site_xmat[sid].reshape(3, 3),
+            )
+        return views
 
     def frame_jacobian(self, frame: str) -> np.ndarray:
         """World-frame 6×nv Jacobian [∂p; ∂α] of a site at the last configuration."""
@@ -191,7 +208,8 @@ class Controller:
                 dx_d[part] *= limit * prm.dt / norm
         cost = task.cost
         WJ = cost[:, None] * jacobian
-        H = WJ.T @ WJ + prm.damping * self._eye
+        H = WJ.T @ WJ
+        H.flat[:: self.model.nv + 1] += prm.damping
         f = -(cost * dx_d) @ WJ
         return H, f
 
@@ -200,8 +218,10 @@ class Controller:
         prm = self.params
         step = prm.joint_speed_limit * prm.dt
         gain = prm.position_limit_gain
-        upper = np.clip(gain * (self._q_upper - q), 0.0, step)
-        lower = np.clip(gain * (self._q_lower - q), -step, 0.0)
+        upper = np.minimum(gain * (self._q_upper - q), step)
+        lower = np.maximum(gain * (self._q_lower - q), -step)
+        np.maximum(upper, 0.0, out=upper)
+        np.minimum(lower, 0.0, out=lower)
         # Clipping at 0 keeps Δq = 0 feasible even outside a limit (never expected).
         return lower, upper
 
@@ -222,8 +242,6 @@ class Controller:
         Returns:
             (A, h, (fixture name, row count) in row order, errors, violations).
         """
-        data = self.configuration.data
-        xpos, xmat = data.site_xpos, data.site_xmat
         jacobians: dict[str, np.ndarray] = {}
         blocks_A: list[np.ndarray] = []
         blocks_h: list[np.ndarray] = []
@@ -234,9 +252,7 @@ class Controller:
         for fixture in self.fixtures:
             if not fixture.enabled:
                 continue
-            sid = self._site_ids[fixture.frame]
-            p = xpos[sid]
-            R = xmat[sid].reshape(3, 3)
+            p, R = self.frame_pose(fixture.frame)
             Hx, hx = fixture.rows(p, R)
             J = jacobians.get(fixture.frame)
             if J is None:

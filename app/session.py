@@ -85,8 +85,8 @@ class Session:
                 start_wxyz=self.start_wxyz,
                 seed=self.seed,
             )
-        except (InvalidPoseError, UnknownNameError) as exc:
-            raise ExerciseError(f"{exercise.source}: operator: {exc}") from None
+        except (ExerciseError, InvalidPoseError, UnknownNameError) as exc:
+            raise ExerciseError(f"{exercise.source}: {exc}") from None
         self._handle = HandlePose(position=p_start.copy(), wxyz=self.start_wxyz.copy())
         self._velocity: tuple[np.ndarray, np.ndarray] | None = None
         self._t_operator = 0.0
@@ -159,8 +159,7 @@ class Session:
     # ----- stepping -----------------------------------------------------------------------
 
     def _tip_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        data = self.controller.configuration.data
-        return data.site_xpos[self._tip], data.site_xmat[self._tip].reshape(3, 3)
+        return self.controller.frame_pose(TIP_SITE)
 
     def _advance_handle(self, dt: float) -> None:
         if self.operator is not None:

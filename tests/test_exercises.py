@@ -37,8 +37,10 @@ def test_stratus_line_holds_the_line_and_orientation(runs: dict[str, Session]) -
     s = session.summary()
     line = s["fixtures"]["lateral_line"]
     assert line["error"]["max"] <= line["tolerance"] + 0.05 * MM
-    for axis in ("beam_axis", "array_axis"):
-        assert s["fixtures"][axis]["error"]["max"] <= s["fixtures"][axis]["tolerance"]
+    beam = s["fixtures"]["beam_axis"]
+    assert beam["error"]["max"] <= beam["tolerance"]
+    # Rotation about the beam is held by the spring: the whole orientation stays within 0.1°.
+    assert s["orientation_error_rad"]["max"] < np.radians(0.1)
     assert s["fixtures"]["skin"]["error"]["max"] <= 0.05 * MM
     # It really was a 60 mm lateral sweep, and the operator really pushed 10 mm sideways.
     tip_y = session.recorder.column("tip_y")
