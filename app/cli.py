@@ -1,4 +1,4 @@
-"""Command line: `scanguide exercises | run | bench`.
+"""Command line: `scanguide exercises | run | serve | bench`.
 
 Bad files or arguments print one line naming the file, key and problem, and exit with code 2.
 """
@@ -61,6 +61,23 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from .exercise import exercise_path
+
+    exercise_path(args.exercise)  # Unknown names fail here with the one-line error.
+    from server.main import serve  # The web adapters live outside the engine.
+
+    serve(host=args.host, port=args.port, api_port=args.api_port, exercise=args.exercise)
+    return 0
+
+
+def _port(text: str) -> int:
+    value = int(text)
+    if not 1 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be a port number in 1..65535, got {text!r}")
+    return value
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_benchmarks
 
@@ -101,6 +118,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", default=None, metavar="DIR", help="write DIR/trace.csv and DIR/summary.json"
     )
     run.set_defaults(func=_cmd_run)
+    serve = sub.add_parser("serve", help="run the browser teleoperation server")
+    serve.add_argument("--host", default="127.0.0.1", help="bind address (default: loopback only)")
+    serve.add_argument("--port", type=_port, default=8080, help="viser 3-D view port")
+    serve.add_argument("--api-port", type=_port, default=8000, help="HTTP API and pages port")
+    serve.add_argument("--exercise", default="stratus_line", help="exercise to load first")
+    serve.set_defaults(func=_cmd_serve)
     bench = sub.add_parser("bench", help="run the benchmarks and print JSON")
     bench.add_argument("--quick", action="store_true", help="fewer samples (for smoke tests)")
     bench.set_defaults(func=_cmd_bench)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -20,9 +21,12 @@ class Recorder:
     code, daqp solve time [s], whole control-step time [s].
     """
 
-    def __init__(self, fixture_names: list[str]) -> None:
+    def __init__(self, fixture_names: list[str], *, max_rows: int | None = None) -> None:
         self.fixture_names = list(fixture_names)
-        self.rows: list[tuple[float, ...]] = []
+        # A long-running server keeps only the latest rows (a ring buffer); runs keep all.
+        self.rows: deque[tuple[float, ...]] | list[tuple[float, ...]] = (
+            deque(maxlen=max_rows) if max_rows else []
+        )
 
     @property
     def columns(self) -> list[str]:

@@ -13,6 +13,7 @@ is then the one owner of MuJoCo's data.
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -53,7 +54,9 @@ class SessionState:
 class Session:
     """A running exercise: simulation + controller + fixtures + the operator's handle."""
 
-    def __init__(self, exercise: Exercise, *, seed: int | None = None) -> None:
+    def __init__(
+        self, exercise: Exercise, *, seed: int | None = None, max_trace_rows: int | None = None
+    ) -> None:
         self.exercise = exercise
         self.seed = exercise.seed if seed is None else seed
         model = load_model(exercise.scene)
@@ -91,9 +94,11 @@ class Session:
         self._velocity: tuple[np.ndarray, np.ndarray] | None = None
         self._t_operator = 0.0
         self._fixture_names = [f.name for f in fixtures]
-        self.recorder = Recorder(self._fixture_names)
+        self.recorder = Recorder(self._fixture_names, max_rows=max_trace_rows)
         self._wall_time = 0.0
         self._last: StepResult | None = None
+        self._last_time = 0.0
+        self._last_force = self.sim.probe_contact_force()
 
     @classmethod
     def load(
@@ -187,6 +192,7 @@ class Session:
         p, R = self._tip_pose()
         wxyz = _wxyz(R)
         force = self.sim.probe_contact_force()
+        self._last_time, self._last_force = t, force
         self.sim.step(result.dq)
         row = [t, *q.tolist(), *p.tolist(), *wxyz.tolist(), force]
         errors, violations = result.errors, result.violations
@@ -213,22 +219,38 @@ class Session:
     def state(self) -> SessionState:
         """Snapshot of the latest measured state (arrays are copies)."""
         self.controller.configuration.update(self.sim.q)
+        return self.state_view()
+
+    def state_view(self) -> SessionState:
+        """State at the configuration the controller last evaluated (no kinematics rerun).
+
+        After `step`, that is the measured state at the start of the cycle: time, q, tip pose,
+        errors and violations all belong to the same instant.
+        """
+        data = self.controller.configuration.data
         p, R = self._tip_pose()
         last = self._last
         return SessionState(
-            time=self.sim.time,
-            q=self.sim.q,
+            time=float(data.time) if last is None else self._last_time,
+            q=data.qpos.copy(),
             tip_position=p.copy(),
             tip_wxyz=_wxyz(R),
             handle_position=self._handle.position.copy(),
             handle_wxyz=self._handle.wxyz.copy(),
-            contact_force=self.sim.probe_contact_force(),
+            contact_force=self._last_force,
             status=last.status if last else "optimal",
             errors=dict(last.errors) if last else {},
             violations=dict(last.violations) if last else {},
             active=last.active if last else (),
             solve_time=last.solve_time if last else 0.0,
         )
+
+    def orientation_error(self, wxyz: np.ndarray) -> float:
+        """Angle [rad] between an orientation (wxyz) and the probe's start orientation."""
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, np.asarray(wxyz, dtype=float))
+        cos = (float(np.trace(self.R_world_start.T @ R.reshape(3, 3))) - 1.0) / 2.0
+        return math.acos(min(1.0, max(-1.0, cos)))
 
     def summary(self) -> dict[str, Any]:
         """Metrics of everything stepped so far (see `recording.summarize`)."""

@@ -1,0 +1,391 @@
+"""The simulation thread: one owner of the Session, at real time, commands in, snapshots out.
+
+Servers (viser, FastAPI) never touch MuJoCo. They `submit` commands, which the simulation thread
+runs between control cycles (each returns a `Future` with the result or the exception), and they
+read `latest`, an immutable `Snapshot` replaced after every cycle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable, Mapping
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from .controller import ControllerParams, validate_pose
+from .errors import FixtureParameterError, ScanguideError
+from .exercise import list_exercises, load_exercise
+from .session import Session
+
+FixtureState = Literal["satisfied", "active", "violated", "disabled"]
+
+#: Controller parameters that may be changed live, with their valid ranges (inclusive).
+LIVE_PARAMS: dict[str, tuple[float, float]] = {
+    "gain": (0.1, 500.0),
+    "max_linear_speed": (0.001, 1.0),
+    "max_angular_speed": (0.01, 6.0),
+    "recovery_speed": (0.001, 0.5),
+}
+
+#: A browser that stops sending drag updates loses the handle after this long, [s].
+HANDLE_HOLD_TIMEOUT = 1.0
+
+TRACE_ROWS = 30_000  # 60 s at 500 Hz: the server keeps the last minute.
+
+
+class HandleBusyError(ScanguideError):
+    """Another operator holds the handle."""
+
+
+@dataclass(frozen=True)
+class FixtureSnapshot:
+    """One fixture's parameters and state at a control cycle (m, rad)."""
+
+    name: str
+    type: str
+    frame: str
+    enabled: bool
+    params: Mapping[str, Any]
+    error: float
+    violation: float
+    tolerance: float
+    state: FixtureState
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """Immutable state published after each control cycle.
+
+    Attributes:
+        seq: Cycle counter since the server started.
+        published: `time.perf_counter()` when this snapshot was published, [s].
+        handle_seq: Id of the newest handle command this state reflects.
+        body_xpos: (nbody, 3) body positions [m], read-only.
+        body_xmat: (nbody, 9) body rotation matrices, read-only.
+    """
+
+    seq: int
+    published: float
+    exercise: str
+    exercises: tuple[str, ...]
+    time: float
+    paused: bool
+    q: tuple[float, ...]
+    tip_position: tuple[float, float, float]
+    tip_wxyz: tuple[float, float, float, float]
+    handle_position: tuple[float, float, float]
+    handle_wxyz: tuple[float, float, float, float]
+    handle_holder: str | None
+    handle_seq: int
+    status: str
+    solve_time: float
+    contact_force: float
+    orientation_error: float
+    fixtures: tuple[FixtureSnapshot, ...]
+    controller: Mapping[str, Any]
+    cycles: int
+    overruns: int
+    body_xpos: np.ndarray = field(repr=False)
+    body_xmat: np.ndarray = field(repr=False)
+
+    def fixture(self, name: str) -> FixtureSnapshot:
+        for fixture in self.fixtures:
+            if fixture.name == name:
+                return fixture
+        raise KeyError(name)
+
+
+def _readonly(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+class SimulationRunner:
+    """Runs a Session on its own thread at real time (or as fast as possible).
+
+    Args:
+        exercise: Exercise to load first.
+        realtime: Hold the control rate against the wall clock (False: run flat out).
+    """
+
+    def __init__(self, exercise: str = "stratus_line", *, realtime: bool = True) -> None:
+        self.realtime = realtime
+        self._session = self._new_session(exercise)
+        self._commands: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = (
+            queue.SimpleQueue()
+        )
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._paused = False
+        self._holder: str | None = None
+        self._held_until = 0.0
+        self._handle_seq = 0
+        self._seq = 0
+        self._cycles = 0
+        self._overruns = 0
+        self._exercises = tuple(list_exercises())
+        self._published = threading.Condition()
+        self.latest = self._snapshot()
+
+    # ----- lifecycle ----------------------------------------------------------------------
+
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._thread = threading.Thread(target=self._run, name="simulation", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+            self._thread = None
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    # ----- commands (any thread) ----------------------------------------------------------
+
+    def submit(self, command: Callable[[], Any]) -> Future[Any]:
+        """Queue a callable to run on the simulation thread between two cycles."""
+        future: Future[Any] = Future()
+        if not self.running:
+            future.set_exception(RuntimeError("the simulation thread is not running"))
+            return future
+        self._commands.put((command, future))
+        return future
+
+    def call(self, command: Callable[[], Any], timeout: float = 5.0) -> Any:
+        """Submit and wait for the result (re-raises the command's exception)."""
+        return self.submit(command).result(timeout)
+
+    def load_exercise(self, name: str) -> None:
+        session = self._new_session(name)  # Parse and build off the simulation thread.
+
+        def swap() -> None:
+            self._session = session
+            self._holder = None
+
+        self.call(swap)
+
+    def set_handle(self, position: Any, wxyz: Any, *, holder: str = "api") -> int:
+        """Move the handle (m, wxyz). Returns the handle command id; raises HandleBusyError."""
+        p, q = validate_pose(np.asarray(position, dtype=float), np.asarray(wxyz, dtype=float))
+
+        def apply() -> int:
+            now = time.monotonic()
+            if self._holder not in (None, holder) and now < self._held_until:
+                raise HandleBusyError(f"the handle is held by {self._holder}")
+            self._holder = holder
+            self._held_until = now + HANDLE_HOLD_TIMEOUT
+            self._session.set_handle(p, q)
+            self._handle_seq += 1
+            return self._handle_seq
+
+        return int(self.call(apply))
+
+    def release_handle(self, holder: str) -> None:
+        def apply() -> None:
+            if self._holder == holder:
+                self._holder = None
+
+        self.call(apply)
+
+    def snap_handle(self) -> None:
+        """Put the handle back on the probe tip (the probe stops where it is)."""
+
+        def apply() -> None:
+            state = self._session.state()
+            self._session.set_handle(state.tip_position, state.tip_wxyz)
+            self._handle_seq += 1
+
+        self.call(apply)
+
+    def patch_fixture(
+        self, name: str, *, enabled: bool | None = None, params: Mapping[str, Any] | None = None
+    ) -> None:
+        """Enable/disable a fixture and/or change its parameters (validated, atomic)."""
+
+        def apply() -> None:
+            fixture = self._session.fixture(name)
+            if params:
+                fixture.set_params(**params)
+            if enabled is not None:
+                fixture.enabled = enabled
+
+        self.call(apply)
+
+    def set_controller(self, **values: Any) -> None:
+        """Change live controller parameters (see LIVE_PARAMS and `weights`)."""
+        checked: dict[str, Any] = {}
+        for key, value in values.items():
+            if key == "weights":
+                w = tuple(float(v) for v in value)
+                if len(w) != 6 or not all(math.isfinite(v) and 0.0 <= v <= 1e3 for v in w):
+                    raise FixtureParameterError(
+                        f"weights must be 6 numbers in [0, 1000], got {value!r}"
+                    )
+                checked[key] = w
+            elif key in LIVE_PARAMS:
+                lo, hi = LIVE_PARAMS[key]
+                if not (isinstance(value, int | float) and lo <= float(value) <= hi):
+                    raise FixtureParameterError(f"{key} must be in [{lo}, {hi}], got {value!r}")
+                checked[key] = float(value)
+            else:
+                live = [*sorted(LIVE_PARAMS), "weights"]
+                raise FixtureParameterError(f"unknown controller parameter {key!r}; live: {live}")
+
+        def apply() -> None:
+            params = self._session.controller.params
+            self._session.controller.params = dataclasses.replace(params, **checked)
+
+        self.call(apply)
+
+    def reset(self) -> None:
+        name = self._session.exercise.name
+        self.load_exercise(name)
+
+    def pause(self, paused: bool) -> None:
+        def apply() -> None:
+            self._paused = paused
+
+        self.call(apply)
+
+    def wait_for(self, predicate: Callable[[Snapshot], bool], timeout: float = 5.0) -> Snapshot:
+        """Block until a published snapshot satisfies the predicate (TimeoutError if not)."""
+        deadline = time.monotonic() + timeout
+        with self._published:
+            while not predicate(self.latest):
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError("no snapshot satisfied the condition in time")
+                self._published.wait(remaining)
+            return self.latest
+
+    # ----- the simulation thread ----------------------------------------------------------
+
+    @staticmethod
+    def _new_session(name: str) -> Session:
+        return Session(load_exercise(name), max_trace_rows=TRACE_ROWS)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                command, future = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                future.set_result(command())
+            except BaseException as exc:  # Handed to the caller; the loop goes on.
+                future.set_exception(exc)
+
+    def _run(self) -> None:
+        next_deadline = time.perf_counter()
+        while not self._stop.is_set():
+            self._drain()
+            period = self._session.sim.control_dt
+            if not self._paused:
+                self._session.step()
+                self._cycles += 1
+            self._publish()
+            next_deadline += period
+            now = time.perf_counter()
+            if not self.realtime:
+                next_deadline = now
+                continue
+            if now > next_deadline:
+                if not self._paused:
+                    self._overruns += 1
+                if now - next_deadline > 0.1:  # Far behind (e.g. a stall): do not try to catch up.
+                    next_deadline = now
+            else:
+                time.sleep(next_deadline - now)
+        # Fail whatever is still queued: nobody will run it.
+        while True:
+            try:
+                _, future = self._commands.get_nowait()
+            except queue.Empty:
+                break
+            future.set_exception(RuntimeError("the simulation thread stopped"))
+
+    def _publish(self) -> None:
+        snapshot = self._snapshot()
+        with self._published:
+            self.latest = snapshot
+            self._published.notify_all()
+
+    def _snapshot(self) -> Snapshot:
+        session = self._session
+        state = session.state_view()
+        active = set(state.active)
+        fixtures = []
+        for fixture in session.fixtures:
+            error = state.errors.get(fixture.name, 0.0)
+            violation = state.violations.get(fixture.name, 0.0)
+            fixture_state: FixtureState
+            if not fixture.enabled:
+                fixture_state = "disabled"
+            elif violation > 0.0:
+                fixture_state = "violated"
+            elif fixture.name in active:
+                fixture_state = "active"
+            else:
+                fixture_state = "satisfied"
+            fixtures.append(
+                FixtureSnapshot(
+                    name=fixture.name,
+                    type=fixture.type_name,
+                    frame=fixture.frame,
+                    enabled=fixture.enabled,
+                    params=fixture.params(),
+                    error=float(error),
+                    violation=float(violation),
+                    tolerance=float(fixture.tolerance),
+                    state=fixture_state,
+                )
+            )
+        params: ControllerParams = session.controller.params
+        data = session.controller.configuration.data
+        self._seq += 1
+        return Snapshot(
+            seq=self._seq,
+            published=time.perf_counter(),
+            exercise=session.exercise.name,
+            exercises=self._exercises,
+            time=state.time,
+            paused=self._paused,
+            q=tuple(state.q.tolist()),
+            tip_position=tuple(state.tip_position.tolist()),  # type: ignore[arg-type]
+            tip_wxyz=tuple(state.tip_wxyz.tolist()),  # type: ignore[arg-type]
+            handle_position=tuple(state.handle_position.tolist()),  # type: ignore[arg-type]
+            handle_wxyz=tuple(state.handle_wxyz.tolist()),  # type: ignore[arg-type]
+            handle_holder=self._holder if time.monotonic() < self._held_until else None,
+            handle_seq=self._handle_seq,
+            status=state.status,
+            solve_time=state.solve_time,
+            contact_force=state.contact_force,
+            orientation_error=session.orientation_error(state.tip_wxyz),
+            fixtures=tuple(fixtures),
+            controller={
+                "gain": params.gain,
+                "max_linear_speed": params.max_linear_speed,
+                "max_angular_speed": params.max_angular_speed,
+                "recovery_speed": params.recovery_speed,
+                "weights": list(params.weights),
+                "rate_hz": 1.0 / params.dt,
+            },
+            cycles=self._cycles,
+            overruns=self._overruns,
+            body_xpos=_readonly(data.xpos.copy()),
+            body_xmat=_readonly(data.xmat.copy()),
+        )

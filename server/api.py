@@ -1,0 +1,199 @@
+"""The HTTP API (FastAPI): state, handle, fixtures, exercise; a WebSocket stream; the pages.
+
+Handlers only translate: they validate input (pydantic), queue a command for the simulation thread
+and wait for it, or read the latest immutable snapshot. They never touch MuJoCo.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from app.errors import FixtureParameterError, InvalidPoseError, UnknownNameError
+from app.exercise import list_exercises, load_exercise
+from app.runtime import HandleBusyError, SimulationRunner, Snapshot
+
+from .schemas import ControllerPatch, ExerciseRequest, FixturePatch, HandleRequest, PauseRequest
+
+STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
+STREAM_HZ = 50.0
+
+
+def snapshot_json(snapshot: Snapshot) -> dict[str, Any]:
+    """The public JSON form of a snapshot (units: m, rad, s; quaternions wxyz)."""
+    return {
+        "exercise": snapshot.exercise,
+        "time": snapshot.time,
+        "seq": snapshot.seq,
+        "paused": snapshot.paused,
+        "q": list(snapshot.q),
+        "tip": {"position": list(snapshot.tip_position), "wxyz": list(snapshot.tip_wxyz)},
+        "handle": {
+            "position": list(snapshot.handle_position),
+            "wxyz": list(snapshot.handle_wxyz),
+            "holder": snapshot.handle_holder,
+            "seq": snapshot.handle_seq,
+        },
+        "status": snapshot.status,
+        "solve_time_us": snapshot.solve_time * 1e6,
+        "contact_force_n": snapshot.contact_force,
+        "orientation_error_rad": snapshot.orientation_error,
+        "controller": dict(snapshot.controller),
+        "fixtures": [
+            {
+                "id": f.name,
+                "type": f.type,
+                "frame": f.frame,
+                "enabled": f.enabled,
+                "state": f.state,
+                "error": f.error,
+                "violation": f.violation,
+                "tolerance": f.tolerance,
+                "params": dict(f.params),
+            }
+            for f in snapshot.fixtures
+        ],
+        "cycles": snapshot.cycles,
+        "overruns": snapshot.overruns,
+    }
+
+
+def _next_snapshot(runner: SimulationRunner) -> Snapshot:
+    """The first snapshot published after now: it reflects every command that has returned."""
+    seq = runner.latest.seq
+    return runner.wait_for(lambda s: s.seq > seq)
+
+
+def _unprocessable(field: str, message: str) -> HTTPException:
+    # Same shape as FastAPI's own validation errors, so clients parse one format.
+    return HTTPException(status_code=422, detail=[{"loc": ["body", field], "msg": message}])
+
+
+def create_app(runner: SimulationRunner, *, viser_url: str | None = None) -> FastAPI:
+    """The FastAPI application over a running SimulationRunner."""
+    api = FastAPI(
+        title="scanguide",
+        description="Robot-guided ultrasound with constrained-optimization virtual fixtures",
+        version="0.1.0",
+    )
+
+    @api.exception_handler(RequestValidationError)
+    async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI echoes the bad input back; NaN and inf are not JSON, so send their text.
+        errors = [
+            {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "input": repr(e.get("input"))}
+            for e in exc.errors()
+        ]
+        return JSONResponse(status_code=422, content={"detail": errors})
+
+    @api.get("/api/health")
+    def health() -> dict[str, Any]:
+        snapshot = runner.latest
+        return {
+            "status": "ok" if runner.running else "stopped",
+            "exercise": snapshot.exercise,
+            "time": snapshot.time,
+            "cycles": snapshot.cycles,
+            "overruns": snapshot.overruns,
+            "viser_url": viser_url,
+        }
+
+    @api.get("/api/exercises")
+    def exercises() -> dict[str, Any]:
+        items = [{"name": n, "description": load_exercise(n).description} for n in list_exercises()]
+        return {"current": runner.latest.exercise, "exercises": items}
+
+    @api.post("/api/exercise")
+    def set_exercise(request: ExerciseRequest) -> dict[str, Any]:
+        if request.name not in list_exercises():
+            raise _unprocessable(
+                "name", f"unknown exercise {request.name!r}; known: {list_exercises()}"
+            )
+        runner.load_exercise(request.name)
+        return snapshot_json(_next_snapshot(runner))
+
+    @api.get("/api/state")
+    def state() -> dict[str, Any]:
+        return snapshot_json(runner.latest)
+
+    @api.post("/api/handle")
+    def set_handle(request: HandleRequest) -> dict[str, Any]:
+        try:
+            seq = runner.set_handle(request.position, request.wxyz, holder="api")
+        except InvalidPoseError as exc:
+            raise _unprocessable("position", str(exc)) from None
+        except HandleBusyError as exc:
+            raise HTTPException(status_code=409, detail=str(exc)) from None
+        return {"handle_seq": seq}
+
+    @api.post("/api/handle/snap")
+    def snap_handle() -> dict[str, Any]:
+        runner.snap_handle()
+        return {"handle_seq": runner.latest.handle_seq}
+
+    @api.patch("/api/fixtures/{fixture_id}")
+    def patch_fixture(fixture_id: str, patch: FixturePatch) -> dict[str, Any]:
+        names = [f.name for f in runner.latest.fixtures]
+        if fixture_id not in names:
+            raise HTTPException(
+                status_code=404, detail=f"unknown fixture {fixture_id!r}; fixtures: {names}"
+            )
+        for key, value in (patch.params or {}).items():
+            if isinstance(value, float) and not math.isfinite(value):
+                raise _unprocessable(f"params.{key}", f"must be finite, got {value}")
+        try:
+            runner.patch_fixture(fixture_id, enabled=patch.enabled, params=patch.params)
+        except FixtureParameterError as exc:
+            raise _unprocessable("params", str(exc)) from None
+        except UnknownNameError as exc:
+            raise HTTPException(status_code=404, detail=str(exc)) from None
+        return snapshot_json(_next_snapshot(runner))["fixtures"][names.index(fixture_id)]
+
+    @api.patch("/api/controller")
+    def patch_controller(patch: ControllerPatch) -> dict[str, Any]:
+        values = patch.model_dump(exclude_none=True)
+        try:
+            runner.set_controller(**values)
+        except FixtureParameterError as exc:
+            raise _unprocessable("controller", str(exc)) from None
+        return dict(_next_snapshot(runner).controller)
+
+    @api.post("/api/reset")
+    def reset() -> dict[str, Any]:
+        runner.reset()
+        return snapshot_json(_next_snapshot(runner))
+
+    @api.post("/api/pause")
+    def pause(request: PauseRequest) -> dict[str, Any]:
+        runner.pause(request.paused)
+        return {"paused": request.paused}
+
+    @api.websocket("/api/stream")
+    async def stream(websocket: WebSocket) -> None:
+        await websocket.accept()
+        last_seq = -1
+        try:
+            while True:
+                snapshot = runner.latest
+                if snapshot.seq != last_seq:
+                    last_seq = snapshot.seq
+                    await websocket.send_text(json.dumps(snapshot_json(snapshot)))
+                await asyncio.sleep(1.0 / STREAM_HZ)
+        except (WebSocketDisconnect, RuntimeError):
+            return
+
+    @api.get("/", response_class=HTMLResponse)
+    def index() -> str:
+        page = (STATIC_DIR / "index.html").read_text(encoding="utf-8")
+        return page.replace("{{VISER_URL}}", viser_url or "")
+
+    api.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    return api
