@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/scanguide run stratus_line
+	$(VENV)/bin/scanguide serve
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check app tests bench
