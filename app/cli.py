@@ -81,7 +81,11 @@ def _port(text: str) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_benchmarks
 
-    print(json.dumps(run_benchmarks(quick=args.quick), indent=2))
+    result = run_benchmarks(quick=args.quick)
+    from server.bench import run_server_benchmarks  # The web adapters live outside the engine.
+
+    result.update(run_server_benchmarks(quick=args.quick))
+    print(json.dumps(result, indent=2))
     return 0
 
 

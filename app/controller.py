@@ -4,9 +4,11 @@
     s.t.       H_j J_j Δq ≥ h_j          every enabled fixture j (soft, see below)
                max(−q̇_max Δt, g(q_L − q)) ≤ Δq ≤ min(q̇_max Δt, g(q_U − q))   (hard)
 
-The objective is mink's `FrameTask` on the probe tip (its error and Jacobian, so that with no
-fixtures and no speed clipping the step equals `mink.solve_ik`), with Δx_d = K·Δt·(target ⊖
-current), clipped to the linear and angular speed limits. W is diagonal, in the probe-tip frame.
+The objective is mink's `FrameTask` on the probe tip (its error and Jacobian, gain 1) toward this
+cycle's goal: one bounded spring step from the tip toward the handle, Δx_d = K·Δt·(target ⊖
+current) with translation and rotation split in the world frame and each clipped to its speed
+limit (see `goal_pose`). With no fixtures the step equals `mink.solve_ik` for that pose task and
+the same limits. W is diagonal, in the probe-tip frame.
 
 Priority scheme (why the controller never raises, freezes or emits NaN):
 - Joint position and velocity limits are simple bounds: hard, always satisfiable because the box
@@ -139,6 +141,7 @@ class Controller:
             frame, "site", position_cost=1.0, orientation_cost=1.0, gain=1.0, lm_damping=0.0
         )
         self._target = mink.SE3.identity()
+        self._quat = np.empty(4)
         self._weights: tuple[float, ...] = ()
         nv = model.nv
         self._q_lower = model.jnt_range[:, 0].copy()
@@ -184,12 +187,53 @@ class Controller:
         mujoco.mj_jacSite(self.model, self.configuration.data, self._jacp, self._jacr, sid)
         return np.vstack((self._jacp, self._jacr))
 
+    def goal_pose(
+        self, target_position: np.ndarray, target_wxyz: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """This cycle's goal: one bounded spring step from the tip toward the handle.
+
+        Δp = K·Δt·(p_target − p) and the rotation vector r = K·Δt·log(R_target R_tipᵀ), both in
+        the world frame and each clipped to its speed limit times Δt; the goal is (p + Δp,
+        exp(r)·R_tip). Translation and rotation are split before the pose task sees them, so a
+        large blocked offset (the operator pushing into a fixture) never turns into a rotation.
+
+        Returns:
+            (goal position [m], goal wxyz), from the configuration of the last `step`.
+        """
+        prm = self.params
+        p, R = self.frame_pose(self.frame)
+        k = min(prm.gain * prm.dt, 1.0)
+        dp = k * (target_position - p)
+        tip_wxyz = self._quat
+        mujoco.mju_mat2Quat(tip_wxyz, R.reshape(9))
+        rel = np.empty(4)
+        mujoco.mju_negQuat(rel, tip_wxyz)
+        mujoco.mju_mulQuat(rel, target_wxyz, rel)
+        if rel[0] < 0.0:  # the short way round
+            rel *= -1.0
+        rotvec = np.empty(3)
+        mujoco.mju_quat2Vel(rotvec, rel, 1.0)
+        rotvec *= k
+        for vector, limit in ((dp, prm.max_linear_speed), (rotvec, prm.max_angular_speed)):
+            norm = math.sqrt(float(vector @ vector))
+            if norm > limit * prm.dt:
+                vector *= limit * prm.dt / norm
+        goal_wxyz = np.empty(4)
+        angle = math.sqrt(float(rotvec @ rotvec))
+        if angle > 0.0:
+            mujoco.mju_axisAngle2Quat(rel, rotvec / angle, angle)
+            mujoco.mju_mulQuat(goal_wxyz, rel, tip_wxyz)
+        else:
+            goal_wxyz[:] = tip_wxyz
+        return p + dp, goal_wxyz
+
     def _objective(self, position: np.ndarray, wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(H, f) of ½ΔqᵀHΔq + fᵀΔq for the clipped spring toward the target pose."""
+        """(H, f) of ½ΔqᵀHΔq + fᵀΔq: mink's pose task toward this cycle's goal, gain 1."""
         prm = self.params
         task = self.task
-        self._target.wxyz_xyz[:4] = wxyz
-        self._target.wxyz_xyz[4:] = position
+        goal_position, goal_wxyz = self.goal_pose(position, wxyz)
+        self._target.wxyz_xyz[:4] = goal_wxyz
+        self._target.wxyz_xyz[4:] = goal_position
         task.transform_target_to_world = self._target
         if prm.weights != self._weights:
             task.set_position_cost(np.asarray(prm.weights[:3]))
@@ -197,20 +241,11 @@ class Controller:
             self._weights = prm.weights
         # One call for error and Jacobian (mink's public pair fetches the frame twice).
         error, jacobian = task._error_and_jacobian(self.configuration)
-        # mink drives J Δq toward −gain·e; our gain is K·Δt, then each part is clipped.
-        dx_d = error * -min(prm.gain * prm.dt, 1.0)
-        for part, limit in (
-            (slice(0, 3), prm.max_linear_speed),
-            (slice(3, 6), prm.max_angular_speed),
-        ):
-            norm = math.sqrt(float(dx_d[part] @ dx_d[part]))
-            if norm > limit * prm.dt:
-                dx_d[part] *= limit * prm.dt / norm
         cost = task.cost
         WJ = cost[:, None] * jacobian
         H = WJ.T @ WJ
         H.flat[:: self.model.nv + 1] += prm.damping
-        f = -(cost * dx_d) @ WJ
+        f = (cost * error) @ WJ  # mink: J Δq ≈ −gain·e, gain 1
         return H, f
 
     def _joint_box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -10,6 +10,9 @@
     [controller]                       # optional: any ControllerParams field but dt
     [[fixtures]]                       # zero or more: type, name, frame + the fixture's parameters
     [operator]                         # the scripted hand: type = "waypoints" | "static", …
+    [force]                            # optional: force-regulated scanning (app/force.py)
+    [realism]                          # optional, off by default: encoder_noise [rad], latency [s]
+    [stratus]                          # optional: the ideal lateral line for sweep quality
 
 Overrides (`--set key=value`) address keys by dotted path; fixtures by their name:
 `duration=5`, `controller.gain=10`, `fixtures.lateral_line.eps=0.001`, `operator.speed=0.02`.
@@ -44,6 +47,9 @@ _TOP_KEYS = {
     "controller",
     "fixtures",
     "operator",
+    "force",
+    "realism",
+    "stratus",
 }
 _CONTROLLER_KEYS = {f.name for f in dataclasses.fields(ControllerParams)} - {"dt"}
 
@@ -63,6 +69,9 @@ class Exercise:
     fixtures: list[dict[str, Any]]
     operator: dict[str, Any]
     source: str
+    force: dict[str, Any] = dataclasses.field(default_factory=dict)
+    realism: dict[str, Any] = dataclasses.field(default_factory=dict)
+    stratus: dict[str, Any] = dataclasses.field(default_factory=dict)
 
     def controller_params(self) -> ControllerParams:
         """ControllerParams with this exercise's settings and dt = 1/control_rate."""
@@ -189,6 +198,22 @@ def validate(raw: Mapping[str, Any], source: str) -> Exercise:
     operator = raw["operator"]
     if not isinstance(operator, dict):
         raise ExerciseError(f"{source}: operator: expected a table, got {operator!r}")
+    force = raw.get("force", {})
+    if not isinstance(force, dict):
+        raise ExerciseError(f"{source}: force: expected a table, got {force!r}")
+    realism = raw.get("realism", {})
+    if not isinstance(realism, dict):
+        raise ExerciseError(f"{source}: realism: expected a table, got {realism!r}")
+    for key, value in realism.items():
+        if key not in ("encoder_noise", "latency"):
+            raise ExerciseError(
+                f"{source}: realism.{key}: unknown key; valid keys: ['encoder_noise', 'latency']"
+            )
+        if _number(source, f"realism.{key}", value, positive=False) < 0:
+            raise ExerciseError(f"{source}: realism.{key}: must be ≥ 0, got {value!r}")
+    stratus = raw.get("stratus", {})
+    if not isinstance(stratus, dict):
+        raise ExerciseError(f"{source}: stratus: expected a table, got {stratus!r}")
     description = raw.get("description", "")
     scene = raw.get("scene", "ur5_probe.xml")
     if not isinstance(scene, str):
@@ -205,6 +230,9 @@ def validate(raw: Mapping[str, Any], source: str) -> Exercise:
         fixtures=[dict(f) for f in fixtures],
         operator=dict(operator),
         source=source,
+        force=dict(force),
+        realism=dict(realism),
+        stratus=dict(stratus),
     )
 
 

@@ -13,6 +13,7 @@ is then the one owner of MuJoCo's data.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -26,11 +27,14 @@ import numpy as np
 from .controller import Controller, StepResult, validate_pose
 from .errors import ExerciseError, FixtureParameterError, InvalidPoseError, UnknownNameError
 from .exercise import Exercise, load_exercise
-from .fixtures import Fixture, make_fixture
+from .fixtures import Fixture, SurfaceFixture, make_fixture
+from .force import ForceParams, ForceRegulator
 from .model import TIP_SITE, load_model, site_id
 from .operators import HandlePose, Operator, make_operator
+from .realism import Realism
 from .recording import STATUS_CODES, Recorder, summarize, write_summary
 from .simulation import Simulation
+from .stratus import StratusMeter, meter_from_spec
 
 
 @dataclass(frozen=True)
@@ -77,9 +81,21 @@ class Session:
             raise ExerciseError(f"{exercise.source}: fixtures: {exc}") from None
         self.sim.reset(exercise.q0)
         self.controller.configuration.update(self.sim.q)
+        self.realism = Realism(
+            encoder_noise=exercise.realism.get("encoder_noise", 0.0),
+            latency=exercise.realism.get("latency", 0.0),
+            dt=self.sim.control_dt,
+            seed=self.seed,
+        )
+        self.force_regulator: ForceRegulator | None = None
+        if exercise.force:
+            self.force_regulator = self._make_force_regulator(exercise)
         self._tip = site_id(model, TIP_SITE)
         p_start, R_start = self._tip_pose()
         self.R_world_start = R_start.copy()
+        self.stratus: StratusMeter | None = None
+        if exercise.stratus:
+            self.stratus = meter_from_spec(exercise.stratus, self.R_world_start, exercise.source)
         self.start_wxyz = _wxyz(R_start)
         try:
             self.operator: Operator | None = make_operator(
@@ -99,6 +115,36 @@ class Session:
         self._last: StepResult | None = None
         self._last_time = 0.0
         self._last_force = self.sim.probe_contact_force()
+
+    def _make_force_regulator(self, exercise: Exercise) -> ForceRegulator:
+        settings = dict(exercise.force)
+        name = settings.pop("fixture", None)
+        surface = next(
+            (
+                f
+                for f in self.controller.fixtures
+                if isinstance(f, SurfaceFixture) and f.name == name
+            ),
+            None,
+        )
+        if surface is None:
+            raise ExerciseError(
+                f"{exercise.source}: force.fixture: must name a fixture of type 'surface', "
+                f"got {name!r}"
+            )
+        try:
+            params = ForceParams(**settings)
+        except TypeError:
+            valid = [f.name for f in dataclasses.fields(ForceParams)]
+            raise ExerciseError(
+                f"{exercise.source}: force: unknown key in {sorted(settings)}; valid keys: "
+                f"{['fixture', *valid]}"
+            ) from None
+        params.validate(f"{exercise.source}: force")
+        # Start from where the probe is, so the law takes over without a jump.
+        p, _ = self._tip_pose()
+        surface.set_depth(surface.indentation(p))
+        return ForceRegulator(surface, params)
 
     @classmethod
     def load(
@@ -188,12 +234,17 @@ class Session:
         self._advance_handle(dt)
         t = self.sim.time
         q = self.sim.q
-        result = self.controller.step(q, self._handle.position, self._handle.wxyz)
+        force = self.sim.probe_contact_force()
+        if self.force_regulator is not None:
+            self.force_regulator.update(force, dt)
+        q_measured = self.realism.measure(q)
+        result = self.controller.step(q_measured, self._handle.position, self._handle.wxyz)
         p, R = self._tip_pose()
         wxyz = _wxyz(R)
-        force = self.sim.probe_contact_force()
+        if self.stratus is not None:
+            self.stratus.update(t, p, R)
         self._last_time, self._last_force = t, force
-        self.sim.step(result.dq)
+        self.sim.step(self.realism.delay(result.dq))
         row = [t, *q.tolist(), *p.tolist(), *wxyz.tolist(), force]
         errors, violations = result.errors, result.violations
         for name in self._fixture_names:
@@ -254,13 +305,16 @@ class Session:
 
     def summary(self) -> dict[str, Any]:
         """Metrics of everything stepped so far (see `recording.summarize`)."""
-        return summarize(
+        summary = summarize(
             self.recorder,
             exercise=self.exercise.name,
             tolerances={f.name: float(f.tolerance) for f in self.controller.fixtures},
             R_world_reference=self.R_world_start,
             wall_time=self._wall_time,
         )
+        if self.stratus is not None:
+            summary["stratus"] = self.stratus.result()
+        return summary
 
     def write_outputs(self, out_dir: Path) -> tuple[Path, Path]:
         """Write `trace.csv` and `summary.json` into out_dir (created if needed)."""

@@ -11,14 +11,18 @@ import numpy as np
 from .errors import InvalidPoseError
 from .model import FOOTPRINT_GEOM
 
+#: Farthest the servo reference may run ahead of the measured joints, [rad].
+MAX_REFERENCE_LEAD = 0.01
+
 
 class Simulation:
     """MuJoCo physics of the arm, stepped one control cycle at a time.
 
     The joint servo is UR-style (servoj): the controller sends a joint increment Δq for the next
-    control period, and the scene's position servos track the increment with velocity feed-forward,
-    τ = Kp (q_meas + Δq/2 − q) + Kv (Δq/Δt − q̇) + g(q), clipped to UR's torque limits. The
-    feed-forward goes through the set point: ctrl = q_meas + Δq/2 + (Kv/Kp)·Δq/Δt. The servo law
+    control period; the reference q_ref integrates the increments (bounded to ±10 mrad of the
+    measured joints), and the scene's position servos track it with velocity feed-forward,
+    τ = Kp (q_ref − Δq/2 − q) + Kv (Δq/Δt − q̇) + g(q), clipped to UR's torque limits. The
+    feed-forward goes through the set point: ctrl = q_ref − Δq/2 + (Kv/Kp)·Δq/Δt. The servo law
     runs inside MuJoCo (gains, limits and gravity compensation are in the MJCF).
 
     Args:
@@ -48,6 +52,7 @@ class Simulation:
         kv = -model.actuator_biasprm[:, 2]
         # Set-point lead that turns the servo's damping into velocity feed-forward, [s].
         self._lead = kv / kp / self.control_dt
+        self._q_ref = self.data.qpos.copy()
         self._footprint = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, FOOTPRINT_GEOM)
         self._force6 = np.zeros(6)
 
@@ -73,12 +78,24 @@ class Simulation:
             raise InvalidPoseError(f"q0 must be {self.model.nq} finite angles in rad, got {q0!r}")
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:] = q0
+        self._q_ref = q0.copy()
         mujoco.mj_forward(self.model, self.data)
 
     def step(self, dq: np.ndarray) -> None:
         """Track the joint increment dq [rad] over one control period."""
+        # The reference integrates the increments (UR's servoj tracks absolute targets), so a
+        # steady load (gravity error, contact) leaves no steady error; the lead is bounded so a
+        # blocked arm cannot wind it up.
+        q_ref = self._q_ref
+        q_ref += dq
+        np.clip(
+            q_ref,
+            self.data.qpos - MAX_REFERENCE_LEAD,
+            self.data.qpos + MAX_REFERENCE_LEAD,
+            out=q_ref,
+        )
         # Set point at mid-period: moving exactly at Δq/Δt, the position error averages to zero.
-        self.data.ctrl[:] = self.data.qpos + dq * (0.5 + self._lead)
+        self.data.ctrl[:] = q_ref + dq * (self._lead - 0.5)
         mujoco.mj_step(self.model, self.data, nstep=self.substeps)
 
     def site_pose(self, site: int) -> tuple[np.ndarray, np.ndarray]:

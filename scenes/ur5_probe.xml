@@ -31,9 +31,10 @@
       <joint armature="0.05"/>
     </default>
     <!-- Gel phantom: a compliant contact tuned so that the probe footprint sees about 5 N per mm
-         of indentation, linear to 20 N (measured in tests/test_simulation.py). -->
+         of indentation, linear to 20 N (measured in tests/test_simulation.py). Friction 0.05:
+         coupling gel makes the skin slippery. -->
     <default class="gel">
-      <geom contype="1" conaffinity="1" condim="3" friction="0.2 0.005 0.0001"
+      <geom contype="1" conaffinity="1" condim="3" friction="0.05 0.005 0.0001"
             solref="-200 -30" solimp="0 0.01 0.001" rgba="0.85 0.72 0.62 0.85"/>
     </default>
     <site size="0.004" rgba="1 0.2 0.2 1"/>
@@ -105,7 +106,7 @@
                             rgba="0.9 0.9 0.93 1"/>
                       <geom name="probe_footprint" type="box" size="0.020 0.005 0.005" pos="0 0 0.115"
                             rgba="0.15 0.55 0.9 1" contype="1" conaffinity="1" condim="3"
-                            friction="0.2 0.005 0.0001"/>
+                            friction="0.05 0.005 0.0001"/>
                       <site name="probe_tip" pos="0 0 0.12" size="0.002"/>
                       <site name="probe_shaft" pos="0 0 0.02" size="0.002"/>
                     </body>

@@ -18,7 +18,10 @@ def test_exercises_lists_every_shipped_exercise() -> None:
     out = _run("exercises")
     assert out.returncode == 0
     names = [line.split()[0] for line in out.stdout.splitlines()]
-    assert names == ["curve_follow", "free", "plane_guard", "rcm_pivot", "stratus_line"]
+    assert names == [
+        "curve_follow", "curved_sweep", "free", "plane_guard", "rcm_pivot", "stratus_force",
+        "stratus_line",
+    ]  # fmt: skip
 
 
 def test_run_writes_trace_and_summary(tmp_path: Path) -> None:

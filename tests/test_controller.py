@@ -42,9 +42,9 @@ def _perturbed_target(
 
 @pytest.mark.parametrize("gain, reach", [(20.0, 0.005), (500.0, 0.05)])
 def test_no_fixtures_equals_mink_solve_ik(model: mujoco.MjModel, gain: float, reach: float) -> None:
-    """Same pose task and limits: our Δq equals mink.solve_ik's v·dt to 1e-6.
+    """Same pose task (this cycle's goal, gain 1) and limits: Δq equals mink's v·dt to 1e-6.
 
-    The second case (gain·dt = 1, 50 mm away) saturates the joint velocity limits.
+    The second case (gain·dt = 1, 50 mm away, clipping off) saturates the joint velocity limits.
     """
     params = ControllerParams(gain=gain, max_linear_speed=1e3, max_angular_speed=1e3)
     controller = Controller(model, params=params)
@@ -60,14 +60,9 @@ def test_no_fixtures_equals_mink_solve_ik(model: mujoco.MjModel, gain: float, re
         p, wxyz = _tip_pose(model, q)
         target_p, target_wxyz = _perturbed_target(rng, p, wxyz, reach, 10 * reach)
         result = controller.step(q, target_p, target_wxyz)
-        task = mink.FrameTask(
-            TIP_SITE,
-            "site",
-            position_cost=1.0,
-            orientation_cost=1.0,
-            gain=min(gain * params.dt, 1.0),
-        )
-        task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(target_wxyz), target_p))
+        goal_p, goal_wxyz = controller.goal_pose(target_p, target_wxyz)
+        task = mink.FrameTask(TIP_SITE, "site", position_cost=1.0, orientation_cost=1.0, gain=1.0)
+        task.set_target(mink.SE3.from_rotation_and_translation(mink.SO3(goal_wxyz), goal_p))
         configuration.update(q)
         v = mink.solve_ik(
             configuration, [task], params.dt, "daqp", damping=params.damping, limits=limits
@@ -77,6 +72,19 @@ def test_no_fixtures_equals_mink_solve_ik(model: mujoco.MjModel, gain: float, re
         saturated += int(np.any(np.abs(result.dq) >= params.joint_speed_limit * params.dt - 1e-9))
     if gain == 500.0:
         assert saturated > 10  # The cross-check really covered active velocity limits.
+
+
+def test_goal_is_a_bounded_spring_step(model: mujoco.MjModel) -> None:
+    params = ControllerParams(gain=20.0, max_linear_speed=0.05, max_angular_speed=0.5)
+    controller = Controller(model, params=params)
+    p, wxyz = _tip_pose(model, Q_WORK)
+    controller.step(Q_WORK, p, wxyz)
+    # Small offset: K·Δt of it. Large offset: clipped to v·Δt. Pure translation: no rotation.
+    goal_p, goal_wxyz = controller.goal_pose(p + [0.001, 0, 0], wxyz)
+    np.testing.assert_allclose(goal_p - p, [0.001 * 20 * 0.002, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(goal_wxyz, wxyz, atol=1e-12)
+    goal_p, _ = controller.goal_pose(p + [0.0, 0.3, 0.0], wxyz)
+    assert np.linalg.norm(goal_p - p) == pytest.approx(0.05 * 0.002)
 
 
 def test_speed_clipping_bounds_the_commanded_tip_motion(model: mujoco.MjModel) -> None:

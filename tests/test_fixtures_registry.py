@@ -17,6 +17,8 @@ from app.fixtures import (
     PlaneFixture,
     PointFixture,
     RcmFixture,
+    SurfaceFixture,
+    SurfaceNormalFixture,
     make_fixture,
 )
 
@@ -79,6 +81,24 @@ points = [[0.3, 0, 0.1], [0.35, 0.02, 0.1], [0.4, 0.0, 0.1], [0.45, -0.02, 0.1]]
 eps = 0.001
 degree = 3
 offset = [0, 0, 0.1]
+
+[[fixtures]]
+type = "surface"
+name = "skin_contact"
+frame = "probe_tip"
+shape = "cylinder"
+point = [0.4, 0.2, -0.1]
+direction = [1.0, 0.0, 0.0]
+radius = 0.2
+eps = 0.00002
+
+[[fixtures]]
+type = "surface_normal"
+name = "skin_normal"
+frame = "probe_tip"
+point = [0.4, 0.0, 0.1]
+direction = [0.0, 0.0, 1.0]
+eps = 0.01
 """
 
 
@@ -93,9 +113,11 @@ def test_make_fixture_builds_every_type_from_toml() -> None:
         PlaneFixture,
         PlaneFixture,
         CurveFixture,
+        SurfaceFixture,
+        SurfaceNormalFixture,
     ]
     assert {f.type_name for f in fixtures} == set(FIXTURE_TYPES)
-    assert [f.enabled for f in fixtures] == [True] * 5 + [False, True]
+    assert [f.enabled for f in fixtures] == [True] * 5 + [False, True, True, True]
     for f, spec in zip(fixtures, specs, strict=True):
         assert f.name == spec["name"] and f.frame == spec["frame"]
         # Round trip: params() + type/name/frame rebuilds an equal fixture.
@@ -106,7 +128,9 @@ def test_make_fixture_builds_every_type_from_toml() -> None:
 
 
 def test_registry_keys_are_type_names() -> None:
-    assert sorted(FIXTURE_TYPES) == ["curve", "direction", "line", "plane", "point", "rcm"]
+    assert sorted(FIXTURE_TYPES) == [
+        "curve", "direction", "line", "plane", "point", "rcm", "surface", "surface_normal"
+    ]  # fmt: skip
     for key, cls in FIXTURE_TYPES.items():
         assert cls.type_name == key and issubclass(cls, Fixture)
 

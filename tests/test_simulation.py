@@ -38,9 +38,13 @@ def test_contact_force_is_stable_measurable_and_grows_with_indentation() -> None
 
 def test_pushing_hard_never_tunnels_through_the_phantom() -> None:
     session = Session.load("free")
-    _, tip_z = _press(session, 0.04, seconds=2.0)  # the hand 40 mm into a 50 mm gel block
+    force, tip_z = _press(session, 0.04, seconds=2.0)  # the hand 40 mm into a 50 mm gel block
     z = session.recorder.column("tip_z")
-    assert z.min() > SKIN_Z - 0.010
+    # With no fixture the position-controlled arm presses hard, but the gel keeps pushing back:
+    # the tip stays well inside the block (its bottom is at z = 0.05 m) and the force is large.
+    assert z.min() > 0.05 + 0.01
+    assert force.mean() > 50.0
+    assert force.std() < 0.02 * force.mean()
     assert np.all(np.isfinite(session.recorder.array()))
 
 

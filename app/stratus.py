@@ -1,0 +1,155 @@
+"""STRATUS sweep quality: pose errors against the ideal lateral line, and the expected coherence.
+
+Synthetic tracked aperture ultrasound (Zhang et al., J. Med. Imaging 2016) sums the echoes of
+every pose of a lateral sweep; a pose error δ along the line of sight (the beam, axial) shifts the
+two-way phase by φ = 4πδ/λ, λ = c/f. With random errors of standard deviation σ_φ across poses
+the coherent sum falls to about exp(−σ_φ²/2) of the ideal. Elevational errors and rotations are
+reported beside it (they blur the aperture in other ways).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import ExerciseError
+
+
+@dataclass
+class _Running:
+    """Welford running mean and variance, plus the largest magnitude."""
+
+    n: int = 0
+    mean: float = 0.0
+    m2: float = 0.0
+    peak: float = 0.0
+
+    def add(self, x: float) -> None:
+        self.n += 1
+        delta = x - self.mean
+        self.mean += delta / self.n
+        self.m2 += delta * (x - self.mean)
+        self.peak = max(self.peak, abs(x))
+
+    @property
+    def std(self) -> float:
+        return math.sqrt(self.m2 / self.n) if self.n else 0.0
+
+
+def coherence(axial_std: float, *, frequency: float = 5e6, sound_speed: float = 1540.0) -> float:
+    """Expected synthetic-aperture coherence exp(−σ_φ²/2), σ_φ = 4π σ_axial / λ (σ in m)."""
+    wavelength = sound_speed / frequency
+    sigma_phi = 4.0 * math.pi * axial_std / wavelength
+    return math.exp(-0.5 * sigma_phi * sigma_phi)
+
+
+class StratusMeter:
+    """Accumulates sweep-quality statistics pose by pose (cheap enough for every control step).
+
+    Args:
+        point: A point of the ideal lateral line [m], world frame.
+        direction: The line's direction (the array axis), normalised.
+        R_world_ideal: The ideal probe orientation (columns: lateral, elevation, axial).
+        frequency: Probe centre frequency [Hz] (default 5 MHz).
+        sound_speed: Speed of sound [m/s] (default 1540).
+        start: Poses before this time [s] are not counted (approach, first contact).
+    """
+
+    def __init__(
+        self,
+        *,
+        point: np.ndarray,
+        direction: np.ndarray,
+        R_world_ideal: np.ndarray,
+        frequency: float = 5e6,
+        sound_speed: float = 1540.0,
+        start: float = 0.0,
+    ) -> None:
+        self.point = np.asarray(point, dtype=float)
+        d = np.asarray(direction, dtype=float)
+        self.direction = d / np.linalg.norm(d)
+        self.R_ideal = np.asarray(R_world_ideal, dtype=float)
+        self.axial_axis = self.R_ideal[:, 2]
+        self.elevation_axis = self.R_ideal[:, 1]
+        self.frequency = frequency
+        self.sound_speed = sound_speed
+        self.start = start
+        self.axial = _Running()
+        self.elevational = _Running()
+        self.rotation = _Running()
+        self.last: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def update(self, t: float, p_world_probe: np.ndarray, R_world_probe: np.ndarray) -> None:
+        """Add the pose at time t [s] (position [m], rotation matrix)."""
+        w = p_world_probe - self.point
+        off_line = w - self.direction * float(self.direction @ w)
+        axial = float(off_line @ self.axial_axis)
+        elevational = float(off_line @ self.elevation_axis)
+        cos = (float(np.trace(self.R_ideal.T @ R_world_probe)) - 1.0) / 2.0
+        rotation = math.acos(min(1.0, max(-1.0, cos)))
+        self.last = (axial, elevational, rotation)
+        if t < self.start:
+            return
+        self.axial.add(axial)
+        self.elevational.add(elevational)
+        self.rotation.add(rotation)
+
+    def result(self) -> dict[str, Any]:
+        """Statistics so far: errors in m and rad, the wavelength and the expected coherence."""
+        wavelength = self.sound_speed / self.frequency
+        return {
+            "poses": self.axial.n,
+            "wavelength_m": wavelength,
+            "axial_m": {"mean": self.axial.mean, "std": self.axial.std, "max_abs": self.axial.peak},
+            "elevational_m": {
+                "mean": self.elevational.mean,
+                "std": self.elevational.std,
+                "max_abs": self.elevational.peak,
+            },
+            "rotation_rad": {"mean": self.rotation.mean, "max": self.rotation.peak},
+            "phase_std_rad": 4.0 * math.pi * self.axial.std / wavelength,
+            "coherence": coherence(
+                self.axial.std, frequency=self.frequency, sound_speed=self.sound_speed
+            ),
+        }
+
+
+def meter_from_spec(spec: dict[str, Any], R_world_ideal: np.ndarray, source: str) -> StratusMeter:
+    """A StratusMeter from an exercise's `[stratus]` table (point, direction, frequency, …)."""
+    allowed = {"point", "direction", "frequency", "sound_speed", "start"}
+    for key in spec:
+        if key not in allowed:
+            raise ExerciseError(
+                f"{source}: stratus.{key}: unknown key; valid keys: {sorted(allowed)}"
+            )
+    vectors = {}
+    for key in ("point", "direction"):
+        value = spec.get(key)
+        array = np.asarray(value, dtype=float) if isinstance(value, list) else None
+        if array is None or array.shape != (3,) or not np.all(np.isfinite(array)):
+            raise ExerciseError(
+                f"{source}: stratus.{key}: expected 3 finite numbers, got {value!r}"
+            )
+        vectors[key] = array
+    if np.linalg.norm(vectors["direction"]) < 1e-9:
+        raise ExerciseError(f"{source}: stratus.direction: must not be zero")
+    numbers: dict[str, float] = {}
+    for key, default in (("frequency", 5e6), ("sound_speed", 1540.0), ("start", 0.0)):
+        value = spec.get(key, default)
+        ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+        if not ok or value < 0 or (key != "start" and value == 0):
+            raise ExerciseError(
+                f"{source}: stratus.{key}: must be a finite number > 0, got {value!r}"
+            )
+        numbers[key] = float(value)
+    return StratusMeter(
+        point=vectors["point"],
+        direction=vectors["direction"],
+        R_world_ideal=R_world_ideal,
+        frequency=numbers["frequency"],
+        sound_speed=numbers["sound_speed"],
+        start=numbers["start"],
+    )
