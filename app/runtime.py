@@ -92,6 +92,9 @@ class Snapshot:
     controller: Mapping[str, Any]
     cycles: int
     overruns: int
+    force_target: float | None
+    force_warning: bool
+    stratus: Mapping[str, Any] | None
     body_xpos: np.ndarray = field(repr=False)
     body_xmat: np.ndarray = field(repr=False)
 
@@ -131,6 +134,7 @@ class SimulationRunner:
         self._cycles = 0
         self._overruns = 0
         self._exercises = tuple(list_exercises())
+        self._stratus_cache: dict[str, Any] | None = None
         self._published = threading.Condition()
         self.latest = self._snapshot()
 
@@ -173,6 +177,7 @@ class SimulationRunner:
         def swap() -> None:
             self._session = session
             self._holder = None
+            self._stratus_cache = None
 
         self.call(swap)
 
@@ -324,6 +329,18 @@ class SimulationRunner:
             self.latest = snapshot
             self._published.notify_all()
 
+    def _stratus(self, session: Session) -> Mapping[str, Any] | None:
+        """Sweep quality so far; refreshed every 25 cycles (20 Hz) to keep the loop light."""
+        if session.stratus is None:
+            return None
+        if self._stratus_cache is None or self._seq % 25 == 0:
+            axial, elevational, rotation = session.stratus.last
+            self._stratus_cache = {
+                **session.stratus.result(),
+                "now": {"axial_m": axial, "elevational_m": elevational, "rotation_rad": rotation},
+            }
+        return self._stratus_cache
+
     def _snapshot(self) -> Snapshot:
         session = self._session
         state = session.state_view()
@@ -355,6 +372,7 @@ class SimulationRunner:
                 )
             )
         params: ControllerParams = session.controller.params
+        regulator = session.force_regulator
         data = session.controller.configuration.data
         self._seq += 1
         return Snapshot(
@@ -386,6 +404,9 @@ class SimulationRunner:
             },
             cycles=self._cycles,
             overruns=self._overruns,
+            force_target=regulator.params.target if regulator is not None else None,
+            force_warning=regulator.warning if regulator is not None else False,
+            stratus=self._stratus(session),
             body_xpos=_readonly(data.xpos.copy()),
             body_xmat=_readonly(data.xmat.copy()),
         )

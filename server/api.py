@@ -45,6 +45,12 @@ def snapshot_json(snapshot: Snapshot) -> dict[str, Any]:
         "status": snapshot.status,
         "solve_time_us": snapshot.solve_time * 1e6,
         "contact_force_n": snapshot.contact_force,
+        "force": {
+            "contact_n": snapshot.contact_force,
+            "target_n": snapshot.force_target,
+            "warning": snapshot.force_warning,
+        },
+        "stratus": dict(snapshot.stratus) if snapshot.stratus is not None else None,
         "orientation_error_rad": snapshot.orientation_error,
         "controller": dict(snapshot.controller),
         "fixtures": [

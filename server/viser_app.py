@@ -1,0 +1,276 @@
+"""The operator's browser view: a viser server over a `SimulationRunner`.
+
+Threads (none of them touches MuJoCo data; only the simulation thread does):
+
+- viser's event loop and thread pool run the callbacks. GUI callbacks call the command methods
+  below, which call the runner's public API. Gizmo drag events are only queued (async callback,
+  so they stay in phase order).
+- the *handle relay* thread forwards queued drag samples to `runner.set_handle` /
+  `runner.release_handle`, coalescing a backlog of updates to the newest pose.
+- the *render* thread reads `runner.latest` at `render_hz` and is the only writer of scene and
+  GUI handles: robot meshes, the gizmo (when nobody drags), fixture drawings, readouts, plot.
+
+Usage::
+
+    runner = SimulationRunner("stratus_line"); runner.start()
+    app = ViserApp(runner, port=8080); app.start()   # open app.url
+    ...
+    app.stop(); runner.stop()
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from typing import Any
+
+import viser
+
+from app.exercise import load_exercise
+from app.model import load_model
+from app.runtime import HANDLE_HOLD_TIMEOUT, HandleBusyError, SimulationRunner, Snapshot
+
+from .viser_fixtures import FixtureLayer
+from .viser_gui import ControlPanel, fixture_structure
+from .viser_scene import (
+    DragPhase,
+    DragSample,
+    HandleGizmo,
+    RobotView,
+    apply_default_camera,
+    default_camera,
+    set_client_camera,
+)
+
+log = logging.getLogger(__name__)
+
+__all__ = ["ViserApp", "default_camera"]
+
+_SLOW_PERIOD = 0.1  # [s]: readouts, plot and widget sync at 10 Hz.
+
+
+class ViserApp:
+    """Browser teleoperation: the 3-D scene, the 6-DoF handle and the control panel.
+
+    Args:
+        runner: The simulation thread's owner (already started, or started later).
+        host: Interface to serve on.
+        port: TCP port (0: any free port; a busy port makes viser try the next ones, so read
+            :attr:`url`).
+        render_hz: Scene update rate, [Hz] (30–60 is plenty; drags arrive at ~20 Hz).
+    """
+
+    def __init__(
+        self,
+        runner: SimulationRunner,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        render_hz: float = 30.0,
+    ) -> None:
+        if not 1.0 <= render_hz <= 240.0:
+            raise ValueError(f"render_hz must be in [1, 240] Hz, got {render_hz!r}")
+        self.runner = runner
+        self.render_hz = render_hz
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._samples: queue.SimpleQueue[DragSample] = queue.SimpleQueue()
+        self._lock = threading.Lock()
+        self._drag_holder: str | None = None  # holder of an accepted drag in progress
+        self._drag_seen = 0.0  # time.monotonic() of its last accepted sample, [s]
+
+        snapshot = runner.latest
+        self.server = viser.ViserServer(host=host, port=port, label="scanguide", verbose=False)
+        try:
+            apply_default_camera(self.server)
+            self.server.on_client_connect(set_client_camera)
+            self.server.on_client_disconnect(self._on_disconnect)
+            # The geometry: the model (not data) of the exercise's scene, in this thread.
+            self.robot = RobotView(self.server, load_model(load_exercise(snapshot.exercise).scene))
+            self.gizmo = HandleGizmo(self.server, on_sample=self._samples.put)
+            self.gizmo.show(snapshot.handle_position, snapshot.handle_wxyz)
+            self.fixtures = FixtureLayer(self.server, site_pose=self.robot.site_pose)
+            self.robot.update(snapshot)
+            self.fixtures.sync(snapshot)  # Nodes exist before the first render tick.
+            self.panel = ControlPanel(
+                self.server, commands=self, snapshot=snapshot, rate_hz=render_hz
+            )
+        except BaseException:
+            self.server.stop()  # Don't leak the port on a failed construction.
+            raise
+
+    @property
+    def url(self) -> str:
+        """Address of the viewer, e.g. ``http://127.0.0.1:8080``."""
+        return f"http://{self.server.get_host()}:{self.server.get_port()}"
+
+    # ----- lifecycle ----------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the render and handle-relay threads (daemons). Idempotent."""
+        if self._threads:
+            return
+        self._stop.clear()
+        for target, name in (
+            (self._render_loop, "viser-render"),
+            (self._relay_loop, "viser-handle"),
+        ):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    def stop(self) -> None:
+        """Stop the threads and the viser server (frees the port)."""
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(timeout=2.0)
+        self._threads.clear()
+        self.server.stop()
+
+    # ----- commands (any thread; each raises the runner's error on bad input) -----------------
+
+    def toggle_fixture(self, name: str, enabled: bool) -> None:
+        """Enable or disable a fixture."""
+        self.runner.patch_fixture(name, enabled=bool(enabled))
+
+    def set_fixture_param(self, name: str, key: str, value: float) -> None:
+        """Set one fixture parameter in SI units (``eps`` in [m] or [rad], ``n`` an integer)."""
+        self.runner.patch_fixture(name, params={key: int(value) if key == "n" else float(value)})
+
+    def set_controller(self, **values: Any) -> None:
+        """Live controller parameters (gain [1/s], speeds [m/s], [rad/s], ``weights`` [6])."""
+        self.runner.set_controller(**values)
+
+    def load_exercise(self, name: str) -> None:
+        """Switch exercise (no-op if it is loaded: use `reset`); the render thread rebuilds."""
+        if name != self.runner.latest.exercise:
+            self.runner.load_exercise(name)
+
+    def reset(self) -> None:
+        """Reload the current exercise from its file."""
+        self.runner.reset()
+
+    def toggle_pause(self) -> bool:
+        """Pause or resume the simulation; returns the new paused state."""
+        paused = not self.runner.latest.paused
+        self.runner.pause(paused)
+        return paused
+
+    def snap_handle(self) -> None:
+        """Put the handle back on the probe tip."""
+        self.runner.snap_handle()
+
+    def drag(
+        self,
+        *,
+        client_id: int | str,
+        phase: DragPhase,
+        position: tuple[float, float, float],
+        wxyz: tuple[float, float, float, float],
+    ) -> bool:
+        """Apply one gizmo event of a browser: the update handler behind the gizmo.
+
+        "start"/"update" ask for the handle at the pose (m, wxyz, world); the engine turns it
+        into a bounded spring, so samples are never differenced here. "end" releases it.
+
+        Returns:
+            False if another holder has the handle (the drag is ignored; the render thread
+            puts the gizmo back at the real handle pose), else True.
+        """
+        holder = f"viser-{client_id}"
+        if phase == "end":
+            with self._lock:
+                if self._drag_holder == holder:
+                    self._drag_holder = None
+            self.runner.release_handle(holder)
+            return True
+        try:
+            self.runner.set_handle(position, wxyz, holder=holder)
+        except HandleBusyError:
+            return False
+        with self._lock:
+            self._drag_holder, self._drag_seen = holder, time.monotonic()
+        return True
+
+    def _dragging(self) -> bool:
+        with self._lock:
+            recent = time.monotonic() - self._drag_seen < HANDLE_HOLD_TIMEOUT
+            return self._drag_holder is not None and recent
+
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        # A closed tab sends no drag end: release its hold (harmless if it held nothing).
+        self._samples.put(DragSample("end", int(client.client_id), (0.0, 0.0, 0.0), (1, 0, 0, 0)))
+
+    # ----- threads -----------------------------------------------------------------------
+
+    def _relay_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                batch = [self._samples.get(timeout=0.1)]
+            except queue.Empty:
+                continue
+            while True:
+                try:
+                    batch.append(self._samples.get_nowait())
+                except queue.Empty:
+                    break
+            merged: list[DragSample] = []
+            for sample in batch:  # Only the newest of consecutive updates matters.
+                last = merged[-1] if merged else None
+                same = last is not None and last.client_id == sample.client_id
+                if same and last is not None and last.phase == sample.phase == "update":
+                    merged[-1] = sample
+                else:
+                    merged.append(sample)
+            for sample in merged:
+                try:
+                    self.drag(
+                        client_id=sample.client_id,
+                        phase=sample.phase,
+                        position=sample.position,
+                        wxyz=sample.wxyz,
+                    )
+                except Exception as exc:  # Bad pose, stopped runner: drop the sample.
+                    log.warning("handle sample dropped: %s", exc)
+
+    def _render_loop(self) -> None:
+        period = 1.0 / self.render_hz
+        next_tick = time.perf_counter()
+        last_seq, last_slow = -1, 0.0
+        while not self._stop.is_set():
+            snapshot = self.runner.latest
+            if snapshot.seq != last_seq:
+                last_seq = snapshot.seq
+                now = time.perf_counter()
+                slow = now - last_slow >= _SLOW_PERIOD
+                if slow:
+                    last_slow = now
+                try:
+                    self.render(snapshot, slow=slow)
+                except Exception:  # Keep drawing: one bad frame must not freeze every browser.
+                    log.exception("render failed")
+            next_tick += period
+            delay = next_tick - time.perf_counter()
+            if delay < -period:  # Far behind: don't try to catch up.
+                next_tick, delay = time.perf_counter(), 0.0
+            self._stop.wait(max(delay, 0.0))
+
+    def render(self, snapshot: Snapshot, *, slow: bool = True) -> None:
+        """Draw one snapshot (render thread only; tests call it directly when not started).
+
+        Args:
+            snapshot: The state to show.
+            slow: Also refresh readouts, the plot and the widgets (the render loop does that
+                at 10 Hz).
+        """
+        if fixture_structure(snapshot) != self.panel.structure:
+            self.panel.rebuild_fixtures(snapshot)  # exercise changed
+        self.robot.update(snapshot)
+        if not self._dragging():  # The dragging browser owns the gizmo pose until it lets go.
+            self.gizmo.show(snapshot.handle_position, snapshot.handle_wxyz)
+        self.fixtures.sync(snapshot)
+        self.panel.plot.sample(snapshot)
+        if slow:
+            self.panel.sync(snapshot)

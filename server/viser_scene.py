@@ -1,0 +1,190 @@
+"""The robot, the camera and the operator's handle gizmo in the viser scene.
+
+Everything is in the world frame of the MuJoCo model (UR's base frame, z up, metres). The robot
+meshes come from the model through mjviser; their poses come from `Snapshot.body_xpos/xmat`,
+so this module never touches `MjData` (the simulation thread owns it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Literal, NamedTuple
+
+import mujoco
+import numpy as np
+import viser
+from mjviser import ViserMujocoScene
+
+from app.runtime import Snapshot
+
+DragPhase = Literal["start", "update", "end"]
+
+#: Scene node name of the operator's 6-DoF handle.
+HANDLE_NODE = "/handle"
+
+# A gizmo pose closer than this to the snapshot's handle pose is not re-sent, [m] / [-].
+_POSE_EPS = 1e-7
+
+
+class CameraPose(NamedTuple):
+    """A camera in world coordinates.
+
+    Attributes:
+        position: Eye position, [m].
+        look_at: Point looked at, [m].
+        up: Up direction (unit).
+        fov: Vertical field of view, [rad].
+    """
+
+    position: tuple[float, float, float]
+    look_at: tuple[float, float, float]
+    up: tuple[float, float, float]
+    fov: float
+
+
+def default_camera() -> CameraPose:
+    """The camera every new browser starts with (and "Reset View" returns to).
+
+    In front of and above the flat phantom, opposite the robot base, looking at the probe's
+    working point on the phantom, (-0.45, -0.11, 0.10) m, z up, 50° vertical field of view.
+    """
+    return CameraPose(
+        position=(-0.95, -0.55, 0.45),
+        look_at=(-0.45, -0.11, 0.10),
+        up=(0.0, 0.0, 1.0),
+        fov=math.radians(50.0),
+    )
+
+
+def apply_default_camera(server: viser.ViserServer) -> None:
+    """Make :func:`default_camera` the server's initial camera (new clients, "Reset View")."""
+    camera = default_camera()
+    server.initial_camera.position = camera.position
+    server.initial_camera.look_at = camera.look_at
+    server.initial_camera.up = camera.up
+    server.initial_camera.fov = camera.fov
+
+
+def set_client_camera(client: viser.ClientHandle) -> None:
+    """Put one client's camera at :func:`default_camera` (deterministic for browser tests)."""
+    camera = default_camera()
+    client.camera.up_direction = camera.up
+    client.camera.position = camera.position
+    client.camera.look_at = camera.look_at
+    client.camera.fov = camera.fov
+
+
+class RobotView:
+    """MuJoCo bodies as viser meshes (mjviser), posed from snapshots, in world coordinates.
+
+    Args:
+        server: The viser server.
+        model: The MuJoCo model of the exercise's scene (geometry only; decor stays off).
+    """
+
+    def __init__(self, server: viser.ViserServer, model: mujoco.MjModel) -> None:
+        self.model = model
+        self.scene = ViserMujocoScene(server, model, num_envs=1)
+        # World coordinates: the handle and fixture drawings are world-frame nodes.
+        self.scene.camera_tracking_enabled = False
+        self._last_xpos: np.ndarray | None = None
+        self._last_xmat: np.ndarray | None = None
+
+    def update(self, snapshot: Snapshot) -> bool:
+        """Move the meshes to the snapshot's body poses; returns False if nothing moved."""
+        xpos, xmat = snapshot.body_xpos, snapshot.body_xmat
+        if (
+            self._last_xpos is not None
+            and self._last_xmat is not None
+            and np.array_equal(xpos, self._last_xpos)
+            and np.array_equal(xmat, self._last_xmat)
+        ):
+            return False  # Paused: don't resend identical poses to every browser.
+        self.scene.update_from_arrays(xpos[None], xmat.reshape(-1, 3, 3)[None])
+        self._last_xpos, self._last_xmat = xpos, xmat
+        return True
+
+    def site_pose(self, snapshot: Snapshot, site: str) -> tuple[np.ndarray, np.ndarray]:
+        """World pose of a site at the snapshot: ``(p_world_site [m], R_world_site (3, 3))``.
+
+        Raises:
+            KeyError: The model has no such site.
+        """
+        sid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, site)
+        if sid < 0:
+            raise KeyError(site)
+        body = int(self.model.site_bodyid[sid])
+        R_world_body = snapshot.body_xmat[body].reshape(3, 3)
+        R_body_site = np.zeros(9)
+        mujoco.mju_quat2Mat(R_body_site, self.model.site_quat[sid])
+        p = snapshot.body_xpos[body] + R_world_body @ self.model.site_pos[sid]
+        return p, R_world_body @ R_body_site.reshape(3, 3)
+
+
+@dataclasses.dataclass(frozen=True)
+class DragSample:
+    """One gizmo event from a browser: the handle pose it asks for (m, wxyz, world frame)."""
+
+    phase: DragPhase
+    client_id: int
+    position: tuple[float, float, float]
+    wxyz: tuple[float, float, float, float]
+
+
+class HandleGizmo:
+    """The operator's hand: a 6-DoF transform gizmo at the engine's handle pose.
+
+    Drag events are turned into :class:`DragSample` and handed to ``on_sample`` from an async
+    callback on viser's event loop, which keeps them in phase order (viser's thread-pool
+    callbacks may run out of order) and never blocks the loop.
+
+    Args:
+        server: The viser server.
+        on_sample: Non-blocking sink for drag samples (e.g. ``queue.put``).
+        scale: Gizmo size, [m].
+    """
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        *,
+        on_sample: Callable[[DragSample], None],
+        scale: float = 0.1,
+    ) -> None:
+        # depth_test off: the handle sits at the probe tip, inside the probe's meshes.
+        self.handle = server.scene.add_transform_controls(
+            HANDLE_NODE, scale=scale, depth_test=False, opacity=0.9
+        )
+
+        self._on_sample = on_sample
+        self.handle.on_update(self.on_event)
+
+    async def on_event(self, event: viser.TransformControlsEvent) -> None:
+        """The gizmo's callback (all phases): queue the pose the browser asks for."""
+        p = np.asarray(event.target.position, dtype=float)
+        q = np.asarray(event.target.wxyz, dtype=float)
+        self._on_sample(
+            DragSample(
+                phase=event.phase,
+                client_id=int(event.client_id) if event.client_id is not None else -1,
+                position=(float(p[0]), float(p[1]), float(p[2])),
+                wxyz=(float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+            )
+        )
+
+    def show(
+        self, position: tuple[float, float, float], wxyz: tuple[float, float, float, float]
+    ) -> bool:
+        """Move the gizmo (in every browser) to a pose if it differs; returns True if moved."""
+        p = np.asarray(position, dtype=float)
+        q = np.asarray(wxyz, dtype=float)
+        moved = False
+        if np.max(np.abs(np.asarray(self.handle.position) - p)) > _POSE_EPS:
+            self.handle.position = p
+            moved = True
+        if np.max(np.abs(np.asarray(self.handle.wxyz) - q)) > _POSE_EPS:
+            self.handle.wxyz = q
+            moved = True
+        return moved
