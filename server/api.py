@@ -14,13 +14,14 @@ from typing import Any
 
 from fastapi import FastAPI, HTTPException, Request, WebSocket, WebSocketDisconnect
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 
 from app.errors import FixtureParameterError, InvalidPoseError, UnknownNameError
 from app.exercise import list_exercises, load_exercise
 from app.runtime import HandleBusyError, SimulationRunner, Snapshot
 
+from .imaging import ImagingService
 from .schemas import ControllerPatch, ExerciseRequest, FixturePatch, HandleRequest, PauseRequest
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
@@ -83,8 +84,13 @@ def _unprocessable(field: str, message: str) -> HTTPException:
     return HTTPException(status_code=422, detail=[{"loc": ["body", field], "msg": message}])
 
 
-def create_app(runner: SimulationRunner, *, viser_url: str | None = None) -> FastAPI:
-    """The FastAPI application over a running SimulationRunner."""
+def create_app(
+    runner: SimulationRunner,
+    *,
+    viser_url: str | None = None,
+    imaging: ImagingService | None = None,
+) -> FastAPI:
+    """The FastAPI application over a running SimulationRunner (and its imaging service)."""
     api = FastAPI(
         title="scanguide",
         description="Robot-guided ultrasound with constrained-optimization virtual fixtures",
@@ -181,6 +187,26 @@ def create_app(runner: SimulationRunner, *, viser_url: str | None = None) -> Fas
     def pause(request: PauseRequest) -> dict[str, Any]:
         runner.pause(request.paused)
         return {"paused": request.paused}
+
+    @api.get(
+        "/api/image",
+        responses={
+            200: {"content": {"image/png": {}}, "description": "the live B-mode image (PNG)"},
+            204: {"description": "no contact with the skin: no image"},
+        },
+    )
+    def image() -> Response:
+        if imaging is None:
+            raise HTTPException(status_code=503, detail="imaging is not running in this server")
+        frame = imaging.latest
+        png = imaging.png()
+        if frame is None or png is None:
+            return Response(status_code=204, headers={"X-Contact": "none"})
+        return Response(
+            content=png,
+            media_type="image/png",
+            headers={"X-Frame-Seq": str(frame.seq), "X-Sim-Time": f"{frame.time:.4f}"},
+        )
 
     @api.websocket("/api/stream")
     async def stream(websocket: WebSocket) -> None:

@@ -164,3 +164,40 @@ def test_landing_page_links_the_3d_view_and_docs(client: TestClient) -> None:
     assert 'href="http://127.0.0.1:8080"' in page
     assert 'href="/docs"' in page
     assert client.get("/static/landing.js").status_code == 200
+
+
+def test_image_is_a_png_in_contact_and_absent_without() -> None:
+    import io
+
+    from PIL import Image
+
+    from server.imaging import ImagingService
+
+    runner = SimulationRunner("stratus_line")
+    runner.start()
+    imaging = ImagingService(runner, rate=20.0)
+    imaging.start()
+    try:
+        with TestClient(create_app(runner, imaging=imaging)) as client:
+            time.sleep(0.3)
+            response = client.get("/api/image")
+            assert response.status_code == 204  # hovering 2 mm above the skin: no image
+            client.post("/api/exercise", json={"name": "stratus_force"})
+            runner.wait_for(lambda s: s.contact_force > 3.0, timeout=10.0)
+            deadline = time.monotonic() + 5.0
+            while (response := client.get("/api/image")).status_code != 200:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+            assert response.headers["content-type"] == "image/png"
+            picture = np.asarray(Image.open(io.BytesIO(response.content)))
+            assert picture.shape == (256, 256) and picture.std() > 5
+            state = client.get("/api/state").json()
+            assert 4.0 < state["force"]["contact_n"] < 6.0 and state["force"]["target_n"] == 5.0
+            assert 0.0 <= state["stratus"]["coherence"] <= 1.0
+    finally:
+        imaging.stop()
+        runner.stop()
+
+
+def test_image_without_imaging_service_is_503(client: TestClient) -> None:
+    assert client.get("/api/image").status_code == 503

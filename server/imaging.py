@@ -1,0 +1,110 @@
+"""The live B-mode image: its own thread, fed by the simulation's snapshots (never by MuJoCo).
+
+At `rate` Hz it takes the latest snapshot's probe-tip pose and contact force and synthesises the
+image (app/ultrasound). No contact, no image, as with no gel. The newest frame is kept with the
+snapshot sequence number it belongs to; PNG bytes are encoded on demand and cached.
+"""
+
+from __future__ import annotations
+
+import io
+import threading
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+from PIL import Image
+
+from app.runtime import SimulationRunner
+from app.ultrasound import BModeImager, Phantom
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One B-mode frame: pixels (rows = depth, cols = lateral), or None without contact."""
+
+    seq: int
+    time: float
+    pixels: np.ndarray | None
+    tip_position: tuple[float, float, float]
+    tip_wxyz: tuple[float, float, float, float]
+
+
+class ImagingService:
+    """Synthesises the B-mode image of the latest state at a fixed rate, on its own thread.
+
+    Args:
+        runner: The simulation (read through `runner.latest` only).
+        rate: Frames per second.
+        seed: Phantom seed (same seed, same tissue, same image).
+    """
+
+    def __init__(self, runner: SimulationRunner, *, rate: float = 30.0, seed: int = 0) -> None:
+        self.runner = runner
+        self.rate = rate
+        self.imager = BModeImager(Phantom(seed=seed))
+        self._frame: Frame | None = None
+        self._png: tuple[int, bytes] | None = None
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.frames = 0
+
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="imaging", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None
+
+    @property
+    def latest(self) -> Frame | None:
+        return self._frame
+
+    def render_now(self) -> Frame:
+        """Synthesise the frame of the current snapshot (also what the thread does)."""
+        snapshot = self.runner.latest
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, np.asarray(snapshot.tip_wxyz))
+        pixels = self.imager.image_or_none(
+            np.asarray(snapshot.tip_position), R.reshape(3, 3), snapshot.contact_force
+        )
+        frame = Frame(
+            seq=snapshot.seq,
+            time=snapshot.time,
+            pixels=pixels,
+            tip_position=snapshot.tip_position,
+            tip_wxyz=snapshot.tip_wxyz,
+        )
+        self._frame = frame
+        self.frames += 1
+        return frame
+
+    def png(self) -> bytes | None:
+        """PNG of the newest frame, or None without contact."""
+        frame = self._frame
+        if frame is None or frame.pixels is None:
+            return None
+        with self._lock:
+            if self._png is None or self._png[0] != frame.seq:
+                buffer = io.BytesIO()
+                Image.fromarray(frame.pixels).save(buffer, format="PNG")  # uint8 2-D: gray
+                self._png = (frame.seq, buffer.getvalue())
+            return self._png[1]
+
+    def _run(self) -> None:
+        period = 1.0 / self.rate
+        next_time = time.perf_counter()
+        while not self._stop.is_set():
+            self.render_now()
+            next_time += period
+            delay = next_time - time.perf_counter()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_time = time.perf_counter()  # behind: skip, do not queue frames up
