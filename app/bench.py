@@ -20,6 +20,7 @@ import mink
 import numpy as np
 
 from .session import Session
+from .ultrasound import bench_bmode
 from .ur5_kinematics import UR5_JOINT_NAMES
 
 
@@ -105,9 +106,11 @@ def run_benchmarks(*, quick: bool = False) -> dict[str, Any]:
     }
     result.update(bench_controller_vs_mink(repeats=300 if quick else 5000))
     result["realtime_factor"] = bench_realtime("stratus_line")
+    result["realtime_factor_stratus_force"] = bench_realtime("stratus_force")
+    result["bmode_256x256_ms"] = bench_bmode(repeats=30 if quick else 300)
     if not quick:
         result["realtime_factor_by_exercise"] = {
             name: bench_realtime(name)
-            for name in ("curve_follow", "rcm_pivot", "plane_guard", "free")
+            for name in ("curve_follow", "rcm_pivot", "plane_guard", "free", "curved_sweep")
         }
     return result

@@ -92,6 +92,33 @@ def bench_realtime_with_browser(*, seconds: float) -> dict[str, Any]:
     }
 
 
+def bench_imaging_with_simulation(*, seconds: float) -> dict[str, Any]:
+    """The imaging thread at 30 Hz beside the real-time simulation of `stratus_force`."""
+    from .imaging import ImagingService
+
+    runner = SimulationRunner("stratus_force")
+    runner.start()
+    runner.wait_for(lambda s: s.contact_force > 3.0, timeout=10.0)
+    imaging = ImagingService(runner, rate=30.0)
+    imaging.start()
+    try:
+        time.sleep(0.5)
+        before, frames0 = runner.latest, imaging.frames
+        wall0 = time.perf_counter()
+        time.sleep(seconds)
+        after, frames1 = runner.latest, imaging.frames
+        wall = time.perf_counter() - wall0
+    finally:
+        imaging.stop()
+        runner.stop()
+    cycles = after.cycles - before.cycles
+    return {
+        "image_frames_per_s": (frames1 - frames0) / wall,
+        "control_rate_hz": cycles / wall,
+        "overrun_share": (after.overruns - before.overruns) / cycles if cycles else 1.0,
+    }
+
+
 def run_server_benchmarks(*, quick: bool = False) -> dict[str, Any]:
     runner = SimulationRunner("stratus_line")
     runner.start()
@@ -101,5 +128,8 @@ def run_server_benchmarks(*, quick: bool = False) -> dict[str, Any]:
     finally:
         runner.stop()
     result: dict[str, Any] = {"handle_to_state_latency_ms": latency}
+    result["imaging_beside_simulation"] = bench_imaging_with_simulation(
+        seconds=2.0 if quick else 10.0
+    )
     result["browser_realtime"] = bench_realtime_with_browser(seconds=3.0 if quick else 20.0)
     return result
