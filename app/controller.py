@@ -4,11 +4,12 @@
     s.t.       H_j J_j Δq ≥ h_j          every enabled fixture j (soft, see below)
                max(−q̇_max Δt, g(q_L − q)) ≤ Δq ≤ min(q̇_max Δt, g(q_U − q))   (hard)
 
-The objective is mink's `FrameTask` on the probe tip (its error and Jacobian, gain 1) toward this
-cycle's goal: one bounded spring step from the tip toward the handle, Δx_d = K·Δt·(target ⊖
-current) with translation and rotation split in the world frame and each clipped to its speed
-limit (see `goal_pose`). With no fixtures the step equals `mink.solve_ik` for that pose task and
-the same limits. W is diagonal, in the probe-tip frame.
+The objective tracks this cycle's desired tip motion Δx_d: one bounded spring step toward the
+handle, K·Δt·(target ⊖ current) with translation and rotation split in the world frame and each
+clipped to its speed limit (`_spring_step`). The residual J Δq − Δx_d is weighted by a diagonal W
+in the probe-tip frame. J is the tip's world-frame Jacobian (mj_jacSite), shared with the fixture
+rows. With no fixtures the step equals `mink.solve_ik` with a `FrameTask` on the same goal pose
+(`goal_pose`) and mink's standard limits, to 1e-6 (tests/test_controller.py).
 
 Priority scheme (why the controller never raises, freezes or emits NaN):
 - Joint position and velocity limits are simple bounds: hard, always satisfiable because the box
@@ -116,6 +117,15 @@ def validate_pose(position: np.ndarray, wxyz: np.ndarray) -> tuple[np.ndarray, n
     return p, q / norm
 
 
+def tip_wxyz_to_body(wxyz: np.ndarray, rotvec_world: np.ndarray) -> np.ndarray:
+    """A world-frame rotation vector expressed in the body frame of the orientation wxyz."""
+    body = np.empty(3)
+    conj = np.empty(4)
+    mujoco.mju_negQuat(conj, wxyz)
+    mujoco.mju_rotVecQuat(body, rotvec_world, conj)
+    return body
+
+
 class Controller:
     """The virtual-fixture controller of the probe tip.
 
@@ -137,11 +147,8 @@ class Controller:
         self.frame = frame
         site_id(model, frame)  # Validates the frame name.
         self.configuration = mink.Configuration(model)
-        self.task = mink.FrameTask(
-            frame, "site", position_cost=1.0, orientation_cost=1.0, gain=1.0, lm_damping=0.0
-        )
-        self._target = mink.SE3.identity()
-        self._quat = np.empty(4)
+        self._w = np.ones(6)
+        self._jacobians: dict[str, np.ndarray] = {}
         self._weights: tuple[float, ...] = ()
         nv = model.nv
         self._q_lower = model.jnt_range[:, 0].copy()
@@ -180,31 +187,34 @@ class Controller:
         return views
 
     def frame_jacobian(self, frame: str) -> np.ndarray:
-        """World-frame 6×nv Jacobian [∂p; ∂α] of a site at the last configuration."""
-        sid = self._site_ids.get(frame)
-        if sid is None:
-            sid = self._site_ids[frame] = site_id(self.model, frame)
-        mujoco.mj_jacSite(self.model, self.configuration.data, self._jacp, self._jacr, sid)
-        return np.vstack((self._jacp, self._jacr))
+        """World-frame 6×nv Jacobian [∂p; ∂α] of a site at the last configuration.
 
-    def goal_pose(
+        Computed once per control step and shared by the objective and the fixture rows.
+        """
+        J = self._jacobians.get(frame)
+        if J is None:
+            sid = self._site_ids.get(frame)
+            if sid is None:
+                sid = self._site_ids[frame] = site_id(self.model, frame)
+            mujoco.mj_jacSite(self.model, self.configuration.data, self._jacp, self._jacr, sid)
+            J = self._jacobians[frame] = np.vstack((self._jacp, self._jacr))
+        return J
+
+    def _spring_step(
         self, target_position: np.ndarray, target_wxyz: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """This cycle's goal: one bounded spring step from the tip toward the handle.
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """This cycle's desired tip motion Δx_d = (Δp, r), world frame; and the tip's wxyz.
 
-        Δp = K·Δt·(p_target − p) and the rotation vector r = K·Δt·log(R_target R_tipᵀ), both in
-        the world frame and each clipped to its speed limit times Δt; the goal is (p + Δp,
-        exp(r)·R_tip). Translation and rotation are split before the pose task sees them, so a
-        large blocked offset (the operator pushing into a fixture) never turns into a rotation.
-
-        Returns:
-            (goal position [m], goal wxyz), from the configuration of the last `step`.
+        Δp = K·Δt·(p_target − p) and r = K·Δt·log(R_target R_tipᵀ), each clipped to its speed
+        limit times Δt: a bounded spring toward the handle. Translation and rotation are split,
+        so a large blocked offset (the operator pushing into a fixture) never turns into a
+        rotation.
         """
         prm = self.params
         p, R = self.frame_pose(self.frame)
         k = min(prm.gain * prm.dt, 1.0)
         dp = k * (target_position - p)
-        tip_wxyz = self._quat
+        tip_wxyz = np.empty(4)
         mujoco.mju_mat2Quat(tip_wxyz, R.reshape(9))
         rel = np.empty(4)
         mujoco.mju_negQuat(rel, tip_wxyz)
@@ -212,41 +222,48 @@ class Controller:
         if rel[0] < 0.0:  # the short way round
             rel *= -1.0
         rotvec = np.empty(3)
-        mujoco.mju_quat2Vel(rotvec, rel, 1.0)
-        rotvec *= k
+        mujoco.mju_quat2Vel(rotvec, rel, 1.0 / k)  # rotation vector times k
         for vector, limit in ((dp, prm.max_linear_speed), (rotvec, prm.max_angular_speed)):
             norm = math.sqrt(float(vector @ vector))
             if norm > limit * prm.dt:
                 vector *= limit * prm.dt / norm
-        goal_wxyz = np.empty(4)
-        angle = math.sqrt(float(rotvec @ rotvec))
-        if angle > 0.0:
-            mujoco.mju_axisAngle2Quat(rel, rotvec / angle, angle)
-            mujoco.mju_mulQuat(goal_wxyz, rel, tip_wxyz)
-        else:
-            goal_wxyz[:] = tip_wxyz
+        return dp, rotvec, tip_wxyz
+
+    def goal_pose(
+        self, target_position: np.ndarray, target_wxyz: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The pose one spring step from the tip toward the handle: (position [m], wxyz).
+
+        The objective tracks exactly this pose to first order; the peer test hands it to
+        `mink.FrameTask` and checks that `mink.solve_ik` gives the same Δq.
+        """
+        dp, rotvec, tip_wxyz = self._spring_step(target_position, target_wxyz)
+        p, _ = self.frame_pose(self.frame)
+        goal_wxyz = tip_wxyz.copy()
+        mujoco.mju_quatIntegrate(goal_wxyz, tip_wxyz_to_body(tip_wxyz, rotvec), 1.0)
         return p + dp, goal_wxyz
 
     def _objective(self, position: np.ndarray, wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(H, f) of ½ΔqᵀHΔq + fᵀΔq: mink's pose task toward this cycle's goal, gain 1."""
+        """(H, f) of ½ΔqᵀHΔq + fᵀΔq for ‖W (J Δq − Δx_d)‖² + λ‖Δq‖².
+
+        The residual is expressed in the probe-tip frame (so W weighs lateral, elevational and
+        axial motion), J is the tip's world-frame Jacobian, shared with the fixture rows.
+        """
         prm = self.params
-        task = self.task
-        goal_position, goal_wxyz = self.goal_pose(position, wxyz)
-        self._target.wxyz_xyz[:4] = goal_wxyz
-        self._target.wxyz_xyz[4:] = goal_position
-        task.transform_target_to_world = self._target
+        dp, rotvec, _ = self._spring_step(position, wxyz)
+        _, R = self.frame_pose(self.frame)
+        J = self.frame_jacobian(self.frame)
         if prm.weights != self._weights:
-            task.set_position_cost(np.asarray(prm.weights[:3]))
-            task.set_orientation_cost(np.asarray(prm.weights[3:]))
+            self._w = np.asarray(prm.weights, dtype=float)
             self._weights = prm.weights
-        # One call for error and Jacobian (mink's public pair fetches the frame twice).
-        error, jacobian = task._error_and_jacobian(self.configuration)
-        cost = task.cost
-        WJ = cost[:, None] * jacobian
+        w = self._w
+        RT = R.T
+        WJ = np.vstack((RT @ J[:3], RT @ J[3:]))
+        WJ *= w[:, None]
+        w_dx = w * np.concatenate((RT @ dp, RT @ rotvec))
         H = WJ.T @ WJ
         H.flat[:: self.model.nv + 1] += prm.damping
-        f = (cost * error) @ WJ  # mink: J Δq ≈ −gain·e, gain 1
-        return H, f
+        return H, -(w_dx @ WJ)
 
     def _joint_box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Simple bounds on Δq [rad]: joint position limits (as mink's) and speed limits."""
@@ -277,7 +294,6 @@ class Controller:
         Returns:
             (A, h, (fixture name, row count) in row order, errors, violations).
         """
-        jacobians: dict[str, np.ndarray] = {}
         blocks_A: list[np.ndarray] = []
         blocks_h: list[np.ndarray] = []
         owners: list[tuple[str, int]] = []
@@ -289,10 +305,7 @@ class Controller:
                 continue
             p, R = self.frame_pose(fixture.frame)
             Hx, hx = fixture.rows(p, R)
-            J = jacobians.get(fixture.frame)
-            if J is None:
-                J = jacobians[fixture.frame] = self.frame_jacobian(fixture.frame)
-            blocks_A.append(Hx @ J)
+            blocks_A.append(Hx @ self.frame_jacobian(fixture.frame))
             # Bounded return: when violated by more than one recovery step, relax the whole
             # fixture uniformly (a larger ε) so that its worst row asks for exactly one step.
             worst = hx.max()
@@ -327,6 +340,7 @@ class Controller:
             raise InvalidPoseError(f"q must be {self.model.nq} finite joint angles, got {q!r}")
         target_position, target_wxyz = validate_pose(target_position, target_wxyz)
         self.configuration.update(q)
+        self._jacobians.clear()
         H, f = self._objective(target_position, target_wxyz)
         lower, upper = self._joint_box(q)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -36,6 +37,9 @@ LIVE_PARAMS: dict[str, tuple[float, float]] = {
 
 #: A browser that stops sending drag updates loses the handle after this long, [s].
 HANDLE_HOLD_TIMEOUT = 1.0
+
+#: GIL switch interval while the simulation thread runs, [s].
+GIL_SWITCH_INTERVAL = 0.0005
 
 TRACE_ROWS = 30_000  # 60 s at 500 Hz: the server keeps the last minute.
 
@@ -143,6 +147,9 @@ class SimulationRunner:
     def start(self) -> None:
         if self._thread is not None:
             return
+        # Python hands the GIL over every 5 ms by default: longer than a 2 ms control period.
+        # Other threads (viser, uvicorn, imaging) must give it back well within one period.
+        sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL))
         self._thread = threading.Thread(target=self._run, name="simulation", daemon=True)
         self._thread.start()
 

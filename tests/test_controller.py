@@ -40,13 +40,15 @@ def _perturbed_target(
     return p + rng.uniform(-dp, dp, 3), target_wxyz
 
 
-@pytest.mark.parametrize("gain, reach", [(20.0, 0.005), (500.0, 0.05)])
-def test_no_fixtures_equals_mink_solve_ik(model: mujoco.MjModel, gain: float, reach: float) -> None:
+@pytest.mark.parametrize("speed_limit", [np.pi, 0.1])
+def test_no_fixtures_equals_mink_solve_ik(model: mujoco.MjModel, speed_limit: float) -> None:
     """Same pose task (this cycle's goal, gain 1) and limits: Δq equals mink's v·dt to 1e-6.
 
-    The second case (gain·dt = 1, 50 mm away, clipping off) saturates the joint velocity limits.
+    The second case (joint speed limit 0.1 rad/s, for both) makes the velocity limits active.
     """
-    params = ControllerParams(gain=gain, max_linear_speed=1e3, max_angular_speed=1e3)
+    params = ControllerParams(
+        gain=20.0, max_linear_speed=1e3, max_angular_speed=1e3, joint_speed_limit=speed_limit
+    )
     controller = Controller(model, params=params)
     configuration = mink.Configuration(model)
     limits = [
@@ -58,7 +60,7 @@ def test_no_fixtures_equals_mink_solve_ik(model: mujoco.MjModel, gain: float, re
     for _ in range(40):
         q = Q_WORK + rng.uniform(-0.3, 0.3, 6)
         p, wxyz = _tip_pose(model, q)
-        target_p, target_wxyz = _perturbed_target(rng, p, wxyz, reach, 10 * reach)
+        target_p, target_wxyz = _perturbed_target(rng, p, wxyz, 0.005, 0.05)
         result = controller.step(q, target_p, target_wxyz)
         goal_p, goal_wxyz = controller.goal_pose(target_p, target_wxyz)
         task = mink.FrameTask(TIP_SITE, "site", position_cost=1.0, orientation_cost=1.0, gain=1.0)
@@ -70,7 +72,7 @@ def test_no_fixtures_equals_mink_solve_ik(model: mujoco.MjModel, gain: float, re
         np.testing.assert_allclose(result.dq, v * params.dt, atol=1e-6, rtol=0)
         assert result.status == "optimal"
         saturated += int(np.any(np.abs(result.dq) >= params.joint_speed_limit * params.dt - 1e-9))
-    if gain == 500.0:
+    if speed_limit < 1.0:
         assert saturated > 10  # The cross-check really covered active velocity limits.
 
 
