@@ -1,16 +1,21 @@
-"""The live B-mode image: its own thread, fed by the simulation's snapshots (never by MuJoCo).
+"""The live B-mode image, fed by the simulation's snapshots (never by MuJoCo).
 
-At `rate` Hz it takes the latest snapshot's probe-tip pose and contact force and synthesises the
-image (app/ultrasound). No contact, no image, as with no gel. The newest frame is kept with the
-snapshot sequence number it belongs to; PNG bytes are encoded on demand and cached.
+At `rate` Hz a thread takes the latest snapshot's probe-tip pose and contact force, and a worker
+*process* synthesises the image (app/ultrasound): ~8 ms of numpy per frame would otherwise hold
+the GIL in chunks long enough to make the 2 ms control cycle overrun. No contact, no image, as
+with no gel. The newest frame is kept with the snapshot sequence number it belongs to; PNG bytes
+are encoded on demand and cached.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
+import multiprocessing
 import threading
 import time
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 
 import mujoco
 import numpy as np
@@ -18,6 +23,17 @@ from PIL import Image
 
 from app.runtime import SimulationRunner
 from app.ultrasound import BModeImager, Phantom
+
+
+def _image_worker(conn: Connection, seed: int) -> None:
+    """The worker process: (position, rotation matrix, force) in, pixels or None out."""
+    imager = BModeImager(Phantom(seed=seed))
+    while True:
+        request = conn.recv()
+        if request is None:
+            return
+        position, R, force = request
+        conn.send(imager.image_or_none(position, R, force))
 
 
 @dataclass(frozen=True)
@@ -43,7 +59,12 @@ class ImagingService:
     def __init__(self, runner: SimulationRunner, *, rate: float = 30.0, seed: int = 0) -> None:
         self.runner = runner
         self.rate = rate
+        self.seed = seed
+        # Geometry (shape, pixel ↔ world) for the views; the worker has its own copy.
         self.imager = BModeImager(Phantom(seed=seed))
+        self._conn: Connection | None = None
+        self._worker: multiprocessing.process.BaseProcess | None = None
+        self._request_lock = threading.Lock()
         self._frame: Frame | None = None
         self._png: tuple[int, bytes] | None = None
         self._lock = threading.Lock()
@@ -52,15 +73,33 @@ class ImagingService:
         self.frames = 0
 
     def start(self) -> None:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="imaging", daemon=True)
-            self._thread.start()
+        if self._thread is not None:
+            return
+        # spawn, not fork: this process already runs threads (simulation, servers).
+        context = multiprocessing.get_context("spawn")
+        parent, child = context.Pipe()
+        self._worker = context.Process(
+            target=_image_worker, args=(child, self.seed), name="bmode", daemon=True
+        )
+        self._worker.start()
+        self._conn = parent
+        self._thread = threading.Thread(target=self._run, name="imaging", daemon=True)
+        self._thread.start()
 
     def stop(self) -> None:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(5.0)
             self._thread = None
+        if self._conn is not None:
+            with contextlib.suppress(BrokenPipeError, OSError):  # the worker may be gone
+                self._conn.send(None)
+        if self._worker is not None:
+            self._worker.join(5.0)
+            if self._worker.is_alive():
+                self._worker.terminate()
+            self._worker = None
+        self._conn = None
 
     @property
     def latest(self) -> Frame | None:
@@ -71,9 +110,13 @@ class ImagingService:
         snapshot = self.runner.latest
         R = np.zeros(9)
         mujoco.mju_quat2Mat(R, np.asarray(snapshot.tip_wxyz))
-        pixels = self.imager.image_or_none(
-            np.asarray(snapshot.tip_position), R.reshape(3, 3), snapshot.contact_force
-        )
+        request = (np.asarray(snapshot.tip_position), R.reshape(3, 3), snapshot.contact_force)
+        if self._conn is None:  # not started: synthesise here
+            pixels = self.imager.image_or_none(*request)
+        else:
+            with self._request_lock:  # the thread and a caller may both ask
+                self._conn.send(request)
+                pixels = self._conn.recv()  # waits without the GIL
         frame = Frame(
             seq=snapshot.seq,
             time=snapshot.time,

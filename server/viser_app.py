@@ -8,7 +8,9 @@ Threads (none of them touches MuJoCo data; only the simulation thread does):
 - the *handle relay* thread forwards queued drag samples to `runner.set_handle` /
   `runner.release_handle`, coalescing a backlog of updates to the newest pose.
 - the *render* thread reads `runner.latest` at `render_hz` and is the only writer of scene and
-  GUI handles: robot meshes, the gizmo (when nobody drags), fixture drawings, readouts, plot.
+  GUI handles: robot meshes, the gizmo (when nobody drags), fixture drawings, readouts, plot,
+  and the probe's outputs (`ProbeView`: the B-mode image at ≤ 15 Hz from `imaging.latest`, in
+  the panel and as a plane at the probe; the contact-force arrow; the STRATUS readout).
 
 Usage::
 
@@ -32,8 +34,10 @@ from app.exercise import load_exercise
 from app.model import load_model
 from app.runtime import HANDLE_HOLD_TIMEOUT, HandleBusyError, SimulationRunner, Snapshot
 
+from .imaging import ImagingService
 from .viser_fixtures import FixtureLayer
 from .viser_gui import ControlPanel, fixture_structure
+from .viser_probe import ProbeView
 from .viser_scene import (
     DragPhase,
     DragSample,
@@ -60,6 +64,8 @@ class ViserApp:
         port: TCP port (0: any free port; a busy port makes viser try the next ones, so read
             :attr:`url`).
         render_hz: Scene update rate, [Hz] (30–60 is plenty; drags arrive at ~20 Hz).
+        imaging: The B-mode image source, shown in the panel and as a plane at the probe
+            (None: no image, the panel shows a placeholder).
     """
 
     def __init__(
@@ -69,10 +75,12 @@ class ViserApp:
         host: str = "127.0.0.1",
         port: int = 8080,
         render_hz: float = 30.0,
+        imaging: ImagingService | None = None,
     ) -> None:
         if not 1.0 <= render_hz <= 240.0:
             raise ValueError(f"render_hz must be in [1, 240] Hz, got {render_hz!r}")
         self.runner = runner
+        self.imaging = imaging
         self.render_hz = render_hz
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -97,6 +105,7 @@ class ViserApp:
             self.panel = ControlPanel(
                 self.server, commands=self, snapshot=snapshot, rate_hz=render_hz
             )
+            self.probe = ProbeView(self.server, imaging=imaging, snapshot=snapshot, order=4.5)
         except BaseException:
             self.server.stop()  # Don't leak the port on a failed construction.
             raise
@@ -272,5 +281,6 @@ class ViserApp:
             self.gizmo.show(snapshot.handle_position, snapshot.handle_wxyz)
         self.fixtures.sync(snapshot)
         self.panel.plot.sample(snapshot)
+        self.probe.update(snapshot, slow=slow)
         if slow:
             self.panel.sync(snapshot)

@@ -3,7 +3,8 @@
 One node ``/fixtures/<name>`` per fixture, with its shape as children:
 
 - line: a cylinder of radius = tolerance, ±0.1 m along the line, and its centre line;
-- plane: a translucent 0.2 m square (a slab 2ε thick for mode "within");
+- plane: a translucent 0.2 m square (a slab 2ε thick for mode "within"), back faces only so
+  that what lies inside it (the B-mode image plane) shows;
 - direction: a cone with its apex at the frame, opening along the target direction, half-angle
   = tolerance, 30 mm long (the cone of allowed axis directions), plus its axis;
 - rcm: a small sphere at the remote centre (radius = tolerance, at least 1.5 mm);
@@ -148,7 +149,9 @@ class FixtureDrawing:
                     color=color,
                     dimensions=(PLANE_SIZE, PLANE_SIZE, thickness),
                     opacity=0.35,
-                    side="double",
+                    # Back faces only: the B-mode image plane lies inside the slab (the probe's
+                    # x-z plane is the elevation plane), and back faces never hide it.
+                    side="back",
                 )
             )
         elif fixture.type == "direction":

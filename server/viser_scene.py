@@ -7,6 +7,7 @@ so this module never touches `MjData` (the simulation thread owns it).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections.abc import Callable
@@ -16,6 +17,7 @@ import mujoco
 import numpy as np
 import viser
 from mjviser import ViserMujocoScene
+from mjviser.conversions import create_primitive_mesh
 
 from app.runtime import Snapshot
 
@@ -76,6 +78,54 @@ def set_client_camera(client: viser.ClientHandle) -> None:
     client.camera.fov = camera.fov
 
 
+#: Scene root of the translucent world geoms (one child per geom name).
+TRANSLUCENT_NODE = "/translucent"
+TRANSLUCENT_OPACITY = 0.45
+
+
+def add_translucent_geoms(server: viser.ViserServer, model: mujoco.MjModel) -> dict[str, int]:
+    """Draw the world body's translucent primitive geoms (0 < rgba alpha < 1: the gel phantoms).
+
+    Each is a mesh ``/translucent/<geom name>`` with opacity `TRANSLUCENT_OPACITY`, back faces
+    only, at its (fixed) world pose. Returns ``{name: geom id}`` of the geoms drawn.
+    """
+    drawn: dict[str, int] = {}
+    for gid in range(model.ngeom):
+        alpha = float(model.geom_rgba[gid, 3])
+        if model.geom_bodyid[gid] != 0 or not 0.0 < alpha < 1.0:
+            continue
+        if model.geom_type[gid] not in _PRIMITIVES:
+            continue
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, gid) or f"geom{gid}"
+        mesh = create_primitive_mesh(model, gid)
+        rgb = np.clip(model.geom_rgba[gid, :3] * 255.0, 0, 255).astype(int)
+        server.scene.add_mesh_simple(
+            f"{TRANSLUCENT_NODE}/{name}",
+            np.asarray(mesh.vertices, dtype=np.float32),
+            np.asarray(mesh.faces, dtype=np.uint32),
+            color=(int(rgb[0]), int(rgb[1]), int(rgb[2])),
+            opacity=TRANSLUCENT_OPACITY,
+            # Back faces only: their depth lies behind whatever is inside the gel, so the image
+            # plane and the force arrow inside stay visible whatever the transparency order.
+            side="back",
+            cast_shadow=False,
+            receive_shadow=False,
+            position=model.geom_pos[gid],
+            wxyz=model.geom_quat[gid],
+        )
+        drawn[name] = gid
+    return drawn
+
+
+_PRIMITIVES = {
+    int(mujoco.mjtGeom.mjGEOM_BOX),
+    int(mujoco.mjtGeom.mjGEOM_CYLINDER),
+    int(mujoco.mjtGeom.mjGEOM_SPHERE),
+    int(mujoco.mjtGeom.mjGEOM_CAPSULE),
+    int(mujoco.mjtGeom.mjGEOM_ELLIPSOID),
+}
+
+
 class RobotView:
     """MuJoCo bodies as viser meshes (mjviser), posed from snapshots, in world coordinates.
 
@@ -86,7 +136,12 @@ class RobotView:
 
     def __init__(self, server: viser.ViserServer, model: mujoco.MjModel) -> None:
         self.model = model
-        self.scene = ViserMujocoScene(server, model, num_envs=1)
+        # The gel phantoms are drawn translucent by us (mjviser's merged meshes are opaque):
+        # the B-mode plane and the force arrow sit inside them.
+        shown = copy.copy(model)
+        self.translucent = add_translucent_geoms(server, model)
+        shown.geom_rgba[list(self.translucent.values()), 3] = 0.0  # mjviser skips these
+        self.scene = ViserMujocoScene(server, shown, num_envs=1)
         # World coordinates: the handle and fixture drawings are world-frame nodes.
         self.scene.camera_tracking_enabled = False
         self._last_xpos: np.ndarray | None = None

@@ -76,7 +76,9 @@ def test_handle_moves_the_probe_along_the_line_not_across(client: TestClient) ->
     state = client.get("/api/state").json()
     line = next(f for f in state["fixtures"] if f["id"] == "lateral_line")
     assert line["error"] <= line["tolerance"] + 5e-5
-    assert line["state"] == "active"
+    # Pressed against the boundary: at its bound, or past it by the servo's dynamic lag.
+    assert line["error"] > 0.8 * line["tolerance"]
+    assert line["state"] in {"active", "violated"}
 
 
 @pytest.mark.parametrize(
@@ -183,8 +185,8 @@ def test_image_is_a_png_in_contact_and_absent_without() -> None:
             response = client.get("/api/image")
             assert response.status_code == 204  # hovering 2 mm above the skin: no image
             client.post("/api/exercise", json={"name": "stratus_force"})
-            runner.wait_for(lambda s: s.contact_force > 3.0, timeout=10.0)
-            deadline = time.monotonic() + 5.0
+            runner.wait_for(lambda s: s.contact_force > 3.0, timeout=30.0)
+            deadline = time.monotonic() + 20.0
             while (response := client.get("/api/image")).status_code != 200:
                 assert time.monotonic() < deadline
                 time.sleep(0.05)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import math
 import socket
 import sys
@@ -22,10 +23,21 @@ if ROOT not in sys.path:
 
 from app.errors import FixtureParameterError  # noqa: E402
 from app.runtime import SimulationRunner  # noqa: E402
+from server.imaging import ImagingService  # noqa: E402
 from server.viser_app import ViserApp, default_camera  # noqa: E402
 from server.viser_fixtures import STATE_COLORS, curve_samples  # noqa: E402
 from server.viser_gui import readout_markdown  # noqa: E402
-from server.viser_scene import HANDLE_NODE  # noqa: E402
+from server.viser_probe import (  # noqa: E402
+    BMODE_NODE,
+    FORCE_COLORS,
+    FORCE_NODE,
+    IMAGE_DEPTH,
+    IMAGE_WIDTH,
+    NO_IMAGE,
+    plane_pose,
+    quat_matrix,
+)
+from server.viser_scene import HANDLE_NODE, TRANSLUCENT_NODE  # noqa: E402
 
 
 def eventually(condition: Callable[[], bool], timeout: float = 3.0) -> None:
@@ -230,3 +242,105 @@ def test_readout_names_units_and_holder(runner: SimulationRunner) -> None:
     text = readout_markdown(runner.latest, last_error="boom")
     for word in ("lateral_line", "beam_axis", "skin", "mm", "°", "µs", "held by", "boom"):
         assert word in text
+
+
+# ----- the probe's outputs: B-mode image, image plane, force arrow, STRATUS ---------------------
+
+
+def imaging_app(exercise: str) -> Iterator[ViserApp]:
+    runner = SimulationRunner(exercise)
+    runner.start()
+    imaging = ImagingService(runner)
+    imaging.start()
+    app = ViserApp(runner, port=0, imaging=imaging)
+    app.start()
+    yield app
+    app.stop()
+    imaging.stop()
+    runner.stop()
+
+
+@pytest.fixture
+def contact_app() -> Iterator[ViserApp]:
+    """`stratus_force` (the probe held on the flat phantom at 5 N) with the imaging service."""
+    yield from imaging_app("stratus_force")
+
+
+@pytest.fixture
+def hover_app() -> Iterator[ViserApp]:
+    """`stratus_line` (the probe 2 mm above the skin: no contact, no image)."""
+    yield from imaging_app("stratus_line")
+
+
+def test_bmode_image_in_the_panel_and_on_a_plane_at_the_probe(contact_app: ViserApp) -> None:
+    app, probe = contact_app, contact_app.probe
+    assert probe.plane.name == BMODE_NODE and probe.image.label == "B-mode"
+    app.runner.wait_for(lambda s: s.contact_force > 3, timeout=10.0)
+    eventually(lambda: probe.live and float(np.std(probe.image.image)) > 0.0)
+    assert probe.plane.visible and probe.caption.content != NO_IMAGE
+    assert probe.plane.render_width == IMAGE_WIDTH and probe.plane.render_height == IMAGE_DEPTH
+    assert float(np.std(probe.plane.image)) > 0.0
+    shown = probe.shown
+    assert shown is not None and shown.pixels is not None
+    # The plane is posed from the frame's own tip pose, which is the probe tip's (within a
+    # few frames of motion).
+    position, wxyz = plane_pose(shown.tip_position, shown.tip_wxyz)
+    np.testing.assert_allclose(probe.plane.position, position, atol=1e-9)
+    np.testing.assert_allclose(probe.plane.wxyz, wxyz, atol=1e-9)
+    assert math.dist(shown.tip_position, app.runner.latest.tip_position) < 5e-3
+    # viser draws pixel (r, c) at node-local ((c + ½)/cols − ½) W, ((r + ½)/rows − ½) H, 0)
+    # (columns along node +x, rows along node +y: ViserImage turns the plane by π about x).
+    # That is where the imager put the echo of that pixel: row 0 at the tip, column 0 at −x.
+    imager = app.imaging.imager  # type: ignore[union-attr]
+    rows, cols = shown.pixels.shape
+    R_world_plane = quat_matrix(probe.plane.wxyz)
+    R_world_probe = quat_matrix(shown.tip_wxyz)
+    for r, c in [(0, 0), (0, cols - 1), (rows - 1, 0), (rows // 2, cols // 3)]:
+        local = [((c + 0.5) / cols - 0.5) * IMAGE_WIDTH, ((r + 0.5) / rows - 0.5) * IMAGE_DEPTH, 0]
+        drawn = np.asarray(probe.plane.position) + R_world_plane @ local
+        echo = imager.world_of_pixel(r, c, np.asarray(shown.tip_position), R_world_probe)
+        assert np.linalg.norm(drawn - echo) < 3e-4  # half a pixel: 0.12 mm deep, 0.08 mm wide
+    top_centre = np.asarray(probe.plane.position) + R_world_plane @ [0.0, -IMAGE_DEPTH / 2, 0]
+    np.testing.assert_allclose(top_centre, shown.tip_position, atol=1e-9)
+    # Force arrow and readouts; the STRATUS panel is shown.
+    eventually(lambda: probe.arrow.visible and "target 5.0 N" in probe.force_readout.content)
+    assert probe.arrow.name == FORCE_NODE
+    eventually(lambda: "coherence" in probe.stratus_readout.content)
+    assert probe.stratus_folder.visible and "λ = 308 µm" in probe.stratus_readout.content
+    assert TRANSLUCENT_NODE + "/phantom_flat" in app.server.scene._handle_from_node_name
+
+
+def test_no_contact_hides_the_plane_and_shows_the_placeholder(hover_app: ViserApp) -> None:
+    app, probe = hover_app, hover_app.probe
+    imaging = app.imaging
+    assert imaging is not None
+    eventually(lambda: imaging.frames > 3 and probe.shown is not None)
+    assert probe.shown is not None and probe.shown.pixels is None
+    assert app.runner.latest.contact_force < 0.05
+    assert not probe.live and not probe.plane.visible and not probe.arrow.visible
+    assert probe.caption.content == NO_IMAGE
+    assert probe.image.image.max() < 200 and probe.image.image.std() > 0  # dark, with text
+    assert "contact force: **0.00 N**" in probe.force_readout.content
+    assert "target" not in probe.force_readout.content  # no force law in this exercise
+    eventually(lambda: "coherence" in probe.stratus_readout.content)
+
+
+def test_force_arrow_length_colour_and_warning(idle_app: ViserApp) -> None:
+    probe, base = idle_app.probe, idle_app.runner.latest
+    z_probe = quat_matrix(base.tip_wxyz)[:, 2]
+    for force, color in [(1.0, "ok"), (5.0, "ok"), (17.0, "high"), (25.0, "warning")]:
+        snap = dataclasses.replace(
+            base, contact_force=force, force_target=5.0, force_warning=force > 20
+        )
+        probe.update(snap, slow=True)
+        assert probe.arrow.visible
+        start, end = np.asarray(probe.arrow.points[0], dtype=float)
+        np.testing.assert_allclose(end, base.tip_position, atol=1e-6)  # head on the tip
+        np.testing.assert_allclose(end - start, -0.004 * force * z_probe, atol=1e-5)  # along −z
+        assert tuple(probe.arrow.colors) == FORCE_COLORS[color]
+        assert ("WARNING" in probe.force_readout.content) == (force > 20)
+        assert "target 5.0 N" in probe.force_readout.content
+    probe.update(dataclasses.replace(base, contact_force=0.01), slow=True)
+    assert not probe.arrow.visible
+    probe.update(dataclasses.replace(base, stratus=None), slow=True)
+    assert not probe.stratus_folder.visible  # only for exercises with a STRATUS sweep
