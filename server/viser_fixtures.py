@@ -293,6 +293,8 @@ class ErrorPlot:
         """Append one row (sim time, errors) if time advanced and the fixture set matches."""
         if len(snapshot.fixtures) != len(self._factors):
             return
+        if self._rows and snapshot.time < self._rows[-1][0]:
+            self._rows.clear()  # time went back: a reset or a reloaded exercise starts afresh
         if self._rows and snapshot.time <= self._rows[-1][0]:
             return
         errors = [f.error * k for f, k in zip(snapshot.fixtures, self._factors, strict=True)]

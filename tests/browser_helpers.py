@@ -1,0 +1,385 @@
+"""Helpers for the real-browser tests: Chromium with software WebGL, viser page probes, gizmo drags.
+
+Coordinates: "world" is viser's (= MuJoCo's) world frame, z up, metres. Screen points are CSS
+pixels of the page viewport (what `page.mouse` takes).
+
+The viser client exposes its three.js state on `window.__viserMutable` for end-to-end tests
+(scene, camera, canvas, `nodeRefFromName`); the scene root node `""` carries the rotation from
+viser's world (z up) to three.js's (y up), so world points go through `root.localToWorld`.
+"""
+
+from __future__ import annotations
+
+import glob
+import io
+import math
+import os
+import socket
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from playwright.sync_api import Browser, ConsoleMessage, Page, Playwright
+from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
+
+CHROMIUM = "/usr/bin/chromium"  # Debian's: Playwright's own browser builds can't be downloaded.
+
+# Keep the browser off the network and from throttling a page it thinks is in the background.
+BASE_ARGS = [
+    "--no-sandbox",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+    "--disable-renderer-backgrounding",
+    "--disable-background-timer-throttling",
+]
+# WebGL without a GPU. Mesa's llvmpipe through ANGLE's EGL backend (surfaceless, headless) is
+# ~10x faster here than SwiftShader: with viser's scene redrawn at the server's rate, SwiftShader
+# keeps the GPU process saturated and each input event or screenshot waits seconds for a frame.
+LLVMPIPE_ARGS = ["--use-gl=angle", "--use-angle=gl-egl", "--ignore-gpu-blocklist"]
+SWIFTSHADER_ARGS = [
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--ignore-gpu-blocklist",
+]
+
+
+def _has_llvmpipe() -> bool:
+    # libgl1-mesa-dri (a Recommends of Debian's chromium) and libegl-mesa0.
+    return bool(glob.glob("/usr/lib/*/dri/swrast_dri.so")) and bool(
+        glob.glob("/usr/lib/*/libEGL_mesa.so.0")
+    )
+
+
+# SCANGUIDE_BROWSER_GL=swiftshader|llvmpipe forces one (to compare, or if one misrenders).
+_GL = os.environ.get("SCANGUIDE_BROWSER_GL") or ("llvmpipe" if _has_llvmpipe() else "swiftshader")
+CHROMIUM_ARGS = BASE_ARGS + (LLVMPIPE_ARGS if _GL == "llvmpipe" else SWIFTSHADER_ARGS)
+
+VIEWPORT = {"width": 1280, "height": 800}
+
+#: Fraction of the gizmo scale at which an arrow is grabbed: on the arrow's cone (0.8..1.0), clear
+#: of the rotation arcs, which touch each arrow at 0.65 and of the plane sliders (<0.36).
+GRAB_FRACTION = 0.88
+
+
+def launch_chromium(playwright: Playwright) -> Browser:
+    return playwright.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
+
+
+# ----- ports -------------------------------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def port_is_free(port: int, host: str = "127.0.0.1") -> bool:
+    """Whether a new server could listen on the port now.
+
+    SO_REUSEADDR as every server sets it: connections left in TIME_WAIT don't count, a socket
+    still listening does.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+            s.listen(1)
+        except OSError:
+            return False
+        return True
+
+
+# ----- geometry ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera in world coordinates; ``fov`` is vertical, in radians (viser's)."""
+
+    position: np.ndarray
+    look_at: np.ndarray
+    up: np.ndarray
+    fov: float
+
+    @classmethod
+    def of(cls, position: Any, look_at: Any, up: Any, fov: float) -> Camera:
+        return cls(
+            np.asarray(position, dtype=float),
+            np.asarray(look_at, dtype=float),
+            np.asarray(up, dtype=float),
+            float(fov),
+        )
+
+
+@dataclass(frozen=True)
+class Viewport:
+    """Where the canvas is on the page, CSS pixels."""
+
+    left: float
+    top: float
+    width: float
+    height: float
+
+
+def project(camera: Camera, point: Any, viewport: Viewport) -> np.ndarray:
+    """Screen pixel ``(x, y)`` of a world point, as three.js's PerspectiveCamera maps it."""
+    forward = camera.look_at - camera.position
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, camera.up)
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    d = np.asarray(point, dtype=float) - camera.position
+    depth = d @ forward
+    if depth <= 0:
+        raise ValueError(f"point {point} is behind the camera")
+    t = math.tan(camera.fov / 2.0)
+    ndc_x = (d @ right) / (depth * t * viewport.width / viewport.height)
+    ndc_y = (d @ up) / (depth * t)
+    return np.array(
+        [
+            viewport.left + (ndc_x + 1.0) / 2.0 * viewport.width,
+            viewport.top + (1.0 - ndc_y) / 2.0 * viewport.height,
+        ]
+    )
+
+
+def quat_to_matrix(wxyz: Sequence[float]) -> np.ndarray:
+    w, x, y, z = np.asarray(wxyz, dtype=float) / np.linalg.norm(wxyz)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+# ----- the viser page ----------------------------------------------------------------------------
+
+_CAMERA_JS = """() => {
+  const m = window.__viserMutable;
+  const root = m.nodeRefFromName[''];
+  const cam = m.camera;
+  const V = cam.position.constructor;
+  const toWorld = (v) => root.worldToLocal(v).toArray();
+  const eye = cam.getWorldPosition(new V());
+  const ahead = cam.getWorldDirection(new V()).add(eye);
+  const up = new V(0, 1, 0).applyQuaternion(cam.quaternion).add(eye);
+  const eyeW = toWorld(eye.clone());
+  const sub = (a, b) => a.map((x, i) => x - b[i]);
+  const rect = m.canvas.getBoundingClientRect();
+  return {
+    position: eyeW,
+    forward: sub(toWorld(ahead), eyeW),
+    up: sub(toWorld(up), eyeW),
+    fov: cam.fov * Math.PI / 180,
+    aspect: cam.aspect,
+    rect: [rect.left, rect.top, rect.width, rect.height],
+  };
+}"""
+
+
+class ViserPage:
+    """A Playwright page on a viser server, with probes into the client's scene."""
+
+    def __init__(self, page: Page) -> None:
+        self.page = page
+        self.console: list[str] = []
+        page.on("console", self._on_console)
+
+    def _on_console(self, message: ConsoleMessage) -> None:
+        self.console.append(message.text)
+
+    def open(self, url: str, *, required_nodes: Sequence[str], timeout: float = 30.0) -> None:
+        """Load the page and wait until the websocket is up and the nodes are in the scene."""
+        self.page.goto(url, wait_until="domcontentloaded", timeout=timeout * 1e3)
+        self.wait_connected(required_nodes=required_nodes, timeout=timeout)
+
+    def wait_connected(self, *, required_nodes: Sequence[str], timeout: float = 30.0) -> None:
+        # The worker logs "Connected! ws://..." when its websocket opens; the scene nodes only
+        # exist once the server's scene has been replayed over it, so both together mean "live".
+        deadline = time.monotonic() + timeout
+        while not any(line.startswith("Connected!") for line in self.console):
+            if time.monotonic() > deadline:
+                raise AssertionError(f"viser never connected; console: {self.console[-20:]}")
+            self.page.wait_for_timeout(50)
+        remaining = max(deadline - time.monotonic(), 0.1)
+        self.page.wait_for_function(
+            """(names) => {
+              const m = window.__viserMutable;
+              return !!(m && m.scene && m.camera && m.canvas && m.nodeRefFromName['']
+                && names.every((n) => m.nodeRefFromName[n] !== undefined));
+            }""",
+            arg=list(required_nodes),
+            timeout=remaining * 1e3,
+        )
+
+    def wait_lit(self, timeout: float = 30.0) -> None:
+        """Wait for the scene's environment map: until it's decoded the view renders washed out."""
+        try:
+            self.page.wait_for_function(
+                "() => !!window.__viserMutable.scene.environment", timeout=timeout * 1e3
+            )
+        except PlaywrightTimeoutError:
+            raise AssertionError(f"no environment map in the scene after {timeout} s") from None
+
+    def node_names(self) -> list[str]:
+        return list(self.page.evaluate("() => Object.keys(window.__viserMutable.nodeRefFromName)"))
+
+    def node_world_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position [m] and rotation matrix of a scene node, as the browser has it."""
+        result = self.page.evaluate(
+            """(name) => {
+              const m = window.__viserMutable;
+              const root = m.nodeRefFromName[''];
+              const node = m.nodeRefFromName[name];
+              node.updateWorldMatrix(true, false);
+              const rel = root.matrixWorld.clone().invert().multiply(node.matrixWorld);
+              return rel.elements;
+            }""",
+            name,
+        )
+        matrix = np.asarray(result, dtype=float).reshape(4, 4).T  # three.js is column-major.
+        return matrix[:3, 3].copy(), matrix[:3, :3].copy()
+
+    def mesh_world_position(self, name: str) -> np.ndarray | None:
+        """World position [m] of the first mesh (instance 0 if instanced) under a scene node."""
+        result = self.page.evaluate(
+            """(name) => {
+              const m = window.__viserMutable;
+              const root = m.nodeRefFromName[''];
+              const node = m.nodeRefFromName[name];
+              if (!node) return null;
+              let found = null;
+              node.traverse((o) => {
+                if (found !== null || !(o.isMesh || o.isInstancedMesh)) return;
+                const M = o.matrixWorld.clone();
+                if (o.isInstancedMesh) { o.getMatrixAt(0, M); M.premultiply(o.matrixWorld); }
+                M.premultiply(root.matrixWorld.clone().invert());
+                found = [M.elements[12], M.elements[13], M.elements[14]];
+              });
+              return found;
+            }""",
+            name,
+        )
+        return None if result is None else np.asarray(result, dtype=float)
+
+    def node_props(self, name: str) -> dict[str, Any]:
+        """The props of a scene node's creation message (e.g. a transform control's scale)."""
+        return dict(
+            self.page.evaluate(
+                "(name) => window.__viserSceneTree.getState()[name].message.props", name
+            )
+        )
+
+    def camera(self) -> tuple[Camera, Viewport, float]:
+        """The browser's camera (world), the canvas placement, and the camera's aspect ratio."""
+        c = self.page.evaluate(_CAMERA_JS)
+        position = np.asarray(c["position"], dtype=float)
+        camera = Camera.of(position, position + np.asarray(c["forward"]), c["up"], c["fov"])
+        return camera, Viewport(*c["rect"]), float(c["aspect"])
+
+    def project_in_page(self, point: Sequence[float]) -> np.ndarray:
+        """Screen pixel of a world point by the browser's own camera (three.js `project`)."""
+        xy = self.page.evaluate(
+            """([x, y, z]) => {
+              const m = window.__viserMutable;
+              const root = m.nodeRefFromName[''];
+              const v = root.localToWorld(new m.camera.position.constructor(x, y, z));
+              v.project(m.camera);
+              const r = m.canvas.getBoundingClientRect();
+              return [r.left + (v.x + 1) / 2 * r.width, r.top + (1 - v.y) / 2 * r.height];
+            }""",
+            [float(v) for v in point],
+        )
+        return np.asarray(xy, dtype=float)
+
+    def render_count(self) -> int:
+        """How many frames three.js has rendered (its `renderer.info.render.frame`)."""
+        return int(self.page.evaluate("() => window.__viserTestpoints.rendererInfo.render.frame"))
+
+    def drag(self, path: Sequence[np.ndarray], *, step_ms: int = 25) -> None:
+        """Press the left button at ``path[0]``, move through the rest, release at the end."""
+        mouse = self.page.mouse
+        x0, y0 = path[0]
+        mouse.move(float(x0), float(y0))
+        self.page.wait_for_timeout(step_ms)  # Hover first: R3F raycasts on pointer move.
+        mouse.down()
+        for x, y in path[1:]:
+            self.page.wait_for_timeout(step_ms)
+            mouse.move(float(x), float(y))
+        self.page.wait_for_timeout(step_ms)
+        mouse.up()
+
+
+@dataclass(frozen=True)
+class GizmoAxis:
+    """One translation arrow of the transform gizmo: its index and world direction."""
+
+    index: int
+    direction: np.ndarray
+
+
+def arrow_towards(
+    rotation: np.ndarray, world_direction: Sequence[float]
+) -> tuple[GizmoAxis, float]:
+    """The gizmo arrow most aligned with a world direction, and the sign to move along it."""
+    d = np.asarray(world_direction, dtype=float)
+    d /= np.linalg.norm(d)
+    dots = rotation.T @ d
+    i = int(np.argmax(np.abs(dots)))
+    return GizmoAxis(i, rotation[:, i].copy()), float(np.sign(dots[i]))
+
+
+def arrow_drag_path(
+    camera: Camera,
+    viewport: Viewport,
+    origin: np.ndarray,
+    axis: GizmoAxis,
+    distance: float,
+    *,
+    scale: float,
+    steps: int = 24,
+) -> list[np.ndarray]:
+    """Screen path that grabs an arrow near its tip and drags it ``distance`` [m] along its axis.
+
+    The points are projected from world points on the arrow's line, so each pointer ray meets the
+    drag line where intended whatever the perspective (drei's AxisArrow takes the ray's closest
+    approach to the line through the grabbed point).
+    """
+    grab = origin + axis.direction * scale * GRAB_FRACTION
+    return [
+        project(camera, grab + axis.direction * distance * k / steps, viewport)
+        for k in range(steps + 1)
+    ]
+
+
+# ----- screenshots -------------------------------------------------------------------------------
+
+
+def image_stats(png: bytes, box: tuple[int, int, int, int] | None = None) -> dict[str, float]:
+    """Pixel statistics of a PNG (optionally a ``(left, top, right, bottom)`` crop).
+
+    ``foreground``: fraction of pixels more than 24 (of 255, any channel) from the most common
+    colour (the background); ``std``: the grey level's standard deviation.
+    """
+    from PIL import Image  # Pillow comes with viser (imageio).
+
+    image = Image.open(io.BytesIO(png)).convert("RGB")
+    if box is not None:
+        image = image.crop(box)
+    pixels = np.asarray(image, dtype=np.int16).reshape(-1, 3)
+    colors, counts = np.unique(pixels, axis=0, return_counts=True)
+    background = colors[int(np.argmax(counts))]
+    far = np.max(np.abs(pixels - background), axis=1) > 24
+    return {
+        "foreground": float(np.mean(far)),
+        "std": float(np.std(pixels.mean(axis=1))),
+        "colors": float(len(colors)),
+    }
