@@ -26,9 +26,10 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Literal
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
 import daqp
 import mink
@@ -77,8 +78,7 @@ class ControllerParams:
     rho_soft: float = 1e-6
 
 
-@dataclass(frozen=True)
-class StepResult:
+class StepResult(NamedTuple):
     """What one control cycle produced.
 
     Attributes:
@@ -93,10 +93,11 @@ class StepResult:
         iterations: daqp iterations.
     """
 
+    # A NamedTuple: immutable like a frozen dataclass, and built at C speed every cycle.
     dq: np.ndarray
     status: SolverStatus
-    errors: dict[str, float] = field(default_factory=dict)
-    violations: dict[str, float] = field(default_factory=dict)
+    errors: Mapping[str, float] = MappingProxyType({})
+    violations: Mapping[str, float] = MappingProxyType({})
     active: tuple[str, ...] = ()
     solve_time: float = 0.0
     iterations: int = 0
@@ -147,7 +148,9 @@ class Controller:
         self.frame = frame
         site_id(model, frame)  # Validates the frame name.
         self.configuration = mink.Configuration(model)
-        self._w = np.ones(6)
+        self._w_column = np.ones((6, 1))
+        self._M = np.zeros((6, 6))
+        self._dx = np.zeros(6)
         self._jacobians: dict[str, np.ndarray] = {}
         self._weights: tuple[float, ...] = ()
         nv = model.nv
@@ -254,16 +257,20 @@ class Controller:
         _, R = self.frame_pose(self.frame)
         J = self.frame_jacobian(self.frame)
         if prm.weights != self._weights:
-            self._w = np.asarray(prm.weights, dtype=float)
+            self._w_column = np.asarray(prm.weights, dtype=float)[:, None]
             self._weights = prm.weights
-        w = self._w
-        RT = R.T
-        WJ = np.vstack((RT @ J[:3], RT @ J[3:]))
-        WJ *= w[:, None]
-        w_dx = w * np.concatenate((RT @ dp, RT @ rotvec))
+        # M = W · blockdiag(Rᵀ, Rᵀ): world-frame motion → weighted probe-frame residual.
+        M = self._M
+        M[:3, :3] = R.T
+        M[3:, 3:] = R.T
+        M *= self._w_column
+        dx = self._dx
+        dx[:3] = dp
+        dx[3:] = rotvec
+        WJ = M @ J
         H = WJ.T @ WJ
         H.flat[:: self.model.nv + 1] += prm.damping
-        return H, -(w_dx @ WJ)
+        return H, -((M @ dx) @ WJ)
 
     def _joint_box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Simple bounds on Δq [rad]: joint position limits (as mink's) and speed limits."""

@@ -88,12 +88,10 @@ class Simulation:
         # blocked arm cannot wind it up.
         q_ref = self._q_ref
         q_ref += dq
-        np.clip(
-            q_ref,
-            self.data.qpos - MAX_REFERENCE_LEAD,
-            self.data.qpos + MAX_REFERENCE_LEAD,
-            out=q_ref,
-        )
+        lead = q_ref - self.data.qpos
+        if np.abs(lead).max() > MAX_REFERENCE_LEAD:  # rare: only a blocked arm gets here
+            np.clip(lead, -MAX_REFERENCE_LEAD, MAX_REFERENCE_LEAD, out=lead)
+            q_ref[:] = self.data.qpos + lead
         # Set point at mid-period: moving exactly at Δq/Δt, the position error averages to zero.
         self.data.ctrl[:] = q_ref + dq * (self._lead - 0.5)
         mujoco.mj_step(self.model, self.data, nstep=self.substeps)

@@ -88,7 +88,8 @@ class StratusMeter:
         off_line = w - self.direction * float(self.direction @ w)
         axial = float(off_line @ self.axial_axis)
         elevational = float(off_line @ self.elevation_axis)
-        cos = (float(np.trace(self.R_ideal.T @ R_world_probe)) - 1.0) / 2.0
+        # trace(R_idealᵀ R) as one elementwise product.
+        cos = (float((self.R_ideal * R_world_probe).sum()) - 1.0) / 2.0
         rotation = math.acos(min(1.0, max(-1.0, cos)))
         self.last = (axial, elevational, rotation)
         if t < self.start:
