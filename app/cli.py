@@ -6,6 +6,7 @@ Bad files or arguments print one line naming the file, key and problem, and exit
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from collections.abc import Sequence
@@ -81,10 +82,12 @@ def _port(text: str) -> int:
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_benchmarks
 
-    result = run_benchmarks(quick=args.quick)
-    from server.bench import run_server_benchmarks  # The web adapters live outside the engine.
+    # stdout carries the JSON alone: whatever the parts print (viser's banner) goes to stderr.
+    with contextlib.redirect_stdout(sys.stderr):
+        result = run_benchmarks(quick=args.quick)
+        from server.bench import run_server_benchmarks  # The web adapters live outside app/.
 
-    result.update(run_server_benchmarks(quick=args.quick))
+        result.update(run_server_benchmarks(quick=args.quick))
     print(json.dumps(result, indent=2))
     return 0
 
