@@ -151,13 +151,19 @@ class Controller:
         self._w_column = np.ones((6, 1))
         self._M = np.zeros((6, 6))
         self._dx = np.zeros(6)
+        self._damping = 0.0
+        self._damping_eye = np.zeros((model.nv, model.nv))
+        self._tip_wxyz = np.empty(4)
+        self._rel = np.empty(4)
         self._jacobians: dict[str, np.ndarray] = {}
         self._weights: tuple[float, ...] = ()
         nv = model.nv
         self._q_lower = model.jnt_range[:, 0].copy()
         self._q_upper = model.jnt_range[:, 1].copy()
-        self._jacp = np.zeros((3, nv))
-        self._jacr = np.zeros((3, nv))
+        self._limits = np.concatenate((self._q_upper, self._q_lower))
+        self._box_low = np.zeros(2 * nv)
+        self._box_high = np.zeros(2 * nv)
+        self._jacobian_buffers: dict[str, np.ndarray] = {}
         self._site_ids: dict[str, int] = {}
         self._frame_views: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self._bounds_cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -199,8 +205,11 @@ class Controller:
             sid = self._site_ids.get(frame)
             if sid is None:
                 sid = self._site_ids[frame] = site_id(self.model, frame)
-            mujoco.mj_jacSite(self.model, self.configuration.data, self._jacp, self._jacr, sid)
-            J = self._jacobians[frame] = np.vstack((self._jacp, self._jacr))
+            J = self._jacobian_buffers.get(frame)
+            if J is None:  # one (6, nv) buffer per frame; MuJoCo writes both halves in place
+                J = self._jacobian_buffers[frame] = np.zeros((6, self.model.nv))
+            mujoco.mj_jacSite(self.model, self.configuration.data, J[:3], J[3:], sid)
+            self._jacobians[frame] = J
         return J
 
     def _spring_step(
@@ -217,9 +226,8 @@ class Controller:
         p, R = self.frame_pose(self.frame)
         k = min(prm.gain * prm.dt, 1.0)
         dp = k * (target_position - p)
-        tip_wxyz = np.empty(4)
+        tip_wxyz, rel = self._tip_wxyz, self._rel
         mujoco.mju_mat2Quat(tip_wxyz, R.reshape(9))
-        rel = np.empty(4)
         mujoco.mju_negQuat(rel, tip_wxyz)
         mujoco.mju_mulQuat(rel, target_wxyz, rel)
         if rel[0] < 0.0:  # the short way round
@@ -269,20 +277,26 @@ class Controller:
         dx[3:] = rotvec
         WJ = M @ J
         H = WJ.T @ WJ
-        H.flat[:: self.model.nv + 1] += prm.damping
+        if prm.damping != self._damping:
+            self._damping_eye = prm.damping * np.eye(self.model.nv)
+            self._damping = prm.damping
+        H += self._damping_eye
         return H, -((M @ dx) @ WJ)
 
     def _joint_box(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Simple bounds on Δq [rad]: joint position limits (as mink's) and speed limits."""
         prm = self.params
         step = prm.joint_speed_limit * prm.dt
-        gain = prm.position_limit_gain
-        upper = np.minimum(gain * (self._q_upper - q), step)
-        lower = np.maximum(gain * (self._q_lower - q), -step)
-        np.maximum(upper, 0.0, out=upper)
-        np.minimum(lower, 0.0, out=lower)
-        # Clipping at 0 keeps Δq = 0 feasible even outside a limit (never expected).
-        return lower, upper
+        nv = self.model.nv
+        # Both sides at once: [q_U − q; q_L − q]·gain, clipped to [0, step] and [−step, 0]. The
+        # clip at 0 keeps Δq = 0 feasible even outside a limit (never expected).
+        box = self._limits - np.concatenate((q, q))
+        box *= prm.position_limit_gain
+        self._box_low[nv:] = -step
+        self._box_high[:nv] = step
+        np.minimum(box, self._box_high, out=box)  # ufuncs: far cheaper than np.clip's wrapper
+        np.maximum(box, self._box_low, out=box)
+        return box[nv:], box[:nv]
 
     def _bounds(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Reusable daqp bound and sense arrays for nv simple bounds and m soft rows."""
@@ -315,7 +329,7 @@ class Controller:
             blocks_A.append(Hx @ self.frame_jacobian(fixture.frame))
             # Bounded return: when violated by more than one recovery step, relax the whole
             # fixture uniformly (a larger ε) so that its worst row asks for exactly one step.
-            worst = hx.max()
+            worst = max(hx.tolist(), default=0.0)  # cheaper than ndarray.max() for a few rows
             blocks_h.append(hx - (worst - recovery) if worst > recovery else hx)
             owners.append((fixture.name, len(hx)))
             err = fixture.error(p, R)
