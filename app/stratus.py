@@ -72,8 +72,13 @@ class StratusMeter:
         d = np.asarray(direction, dtype=float)
         self.direction = d / np.linalg.norm(d)
         self.R_ideal = np.asarray(R_world_ideal, dtype=float)
-        self.axial_axis = self.R_ideal[:, 2]
-        self.elevation_axis = self.R_ideal[:, 1]
+        axial_axis = self.R_ideal[:, 2]
+        elevation_axis = self.R_ideal[:, 1]
+        # One product gives the offset along the line, the beam and the elevation axis; the
+        # part along the line is then taken out of the other two (the line need not be ⟂).
+        self._axes = np.vstack((self.direction, axial_axis, elevation_axis))
+        self._line_in_axial = float(self.direction @ axial_axis)
+        self._line_in_elevation = float(self.direction @ elevation_axis)
         self.frequency = frequency
         self.sound_speed = sound_speed
         self.start = start
@@ -84,10 +89,9 @@ class StratusMeter:
 
     def update(self, t: float, p_world_probe: np.ndarray, R_world_probe: np.ndarray) -> None:
         """Add the pose at time t [s] (position [m], rotation matrix)."""
-        w = p_world_probe - self.point
-        off_line = w - self.direction * float(self.direction @ w)
-        axial = float(off_line @ self.axial_axis)
-        elevational = float(off_line @ self.elevation_axis)
+        along, axial_raw, elevation_raw = (self._axes @ (p_world_probe - self.point)).tolist()
+        axial = axial_raw - along * self._line_in_axial
+        elevational = elevation_raw - along * self._line_in_elevation
         # trace(R_idealᵀ R) as one elementwise product.
         cos = (float((self.R_ideal * R_world_probe).sum()) - 1.0) / 2.0
         rotation = math.acos(min(1.0, max(-1.0, cos)))
