@@ -38,6 +38,7 @@ import numpy as np
 
 from .errors import InvalidPoseError
 from .model import TIP_SITE, UR5_MAX_JOINT_SPEED, site_id
+from .rotations import rotate_world
 
 if TYPE_CHECKING:
     from .fixtures import Fixture
@@ -118,15 +119,6 @@ def validate_pose(position: np.ndarray, wxyz: np.ndarray) -> tuple[np.ndarray, n
     return p, q / norm
 
 
-def tip_wxyz_to_body(wxyz: np.ndarray, rotvec_world: np.ndarray) -> np.ndarray:
-    """A world-frame rotation vector expressed in the body frame of the orientation wxyz."""
-    body = np.empty(3)
-    conj = np.empty(4)
-    mujoco.mju_negQuat(conj, wxyz)
-    mujoco.mju_rotVecQuat(body, rotvec_world, conj)
-    return body
-
-
 class Controller:
     """The virtual-fixture controller of the probe tip.
 
@@ -153,7 +145,7 @@ class Controller:
         self._dx = np.zeros(6)
         self._damping = 0.0
         self._damping_eye = np.zeros((model.nv, model.nv))
-        self._tip_wxyz = np.empty(4)
+        self._tip_wxyz = np.array([1.0, 0.0, 0.0, 0.0])
         self._rel = np.empty(4)
         self._jacobians: dict[str, np.ndarray] = {}
         self._weights: tuple[float, ...] = ()
@@ -240,6 +232,11 @@ class Controller:
                 vector *= limit * prm.dt / norm
         return dp, rotvec, tip_wxyz
 
+    @property
+    def tip_wxyz(self) -> np.ndarray:
+        """The tip orientation (wxyz) at the last step's configuration (a copy)."""
+        return self._tip_wxyz.copy()
+
     def goal_pose(
         self, target_position: np.ndarray, target_wxyz: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -250,9 +247,7 @@ class Controller:
         """
         dp, rotvec, tip_wxyz = self._spring_step(target_position, target_wxyz)
         p, _ = self.frame_pose(self.frame)
-        goal_wxyz = tip_wxyz.copy()
-        mujoco.mju_quatIntegrate(goal_wxyz, tip_wxyz_to_body(tip_wxyz, rotvec), 1.0)
-        return p + dp, goal_wxyz
+        return p + dp, rotate_world(tip_wxyz, rotvec)
 
     def _objective(self, position: np.ndarray, wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(H, f) of ½ΔqᵀHΔq + fᵀΔq for ‖W (J Δq − Δx_d)‖² + λ‖Δq‖².

@@ -26,10 +26,10 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-import mujoco
 import numpy as np
 
 from app.errors import ExerciseError, InvalidPoseError, UnknownNameError
+from app.rotations import quat_conj, quat_from_rotvec, quat_mul, rotvec_from_quat
 
 __all__ = [
     "HandlePose",
@@ -187,39 +187,6 @@ def _check_time(t: float) -> float:
     if not _is_number(t) or not math.isfinite(float(t)) or float(t) < 0.0:
         raise InvalidPoseError(f"t must be a finite time ≥ 0 s, got {t!r}")
     return float(t)
-
-
-# --------------------------------------------------------------------------------------------
-# Quaternion helpers (wxyz)
-# --------------------------------------------------------------------------------------------
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a ⊗ b`` of two wxyz quaternions (MuJoCo's)."""
-    out = np.empty(4)
-    mujoco.mju_mulQuat(out, a, b)
-    return out
-
-
-def _quat_conj(q: np.ndarray) -> np.ndarray:
-    """Conjugate (inverse for unit quaternions) of a wxyz quaternion."""
-    out = np.empty(4)
-    mujoco.mju_negQuat(out, q)
-    return out
-
-
-def _quat_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
-    """Unit wxyz quaternion of a rotation vector (rad)."""
-    out = np.array([1.0, 0.0, 0.0, 0.0])
-    mujoco.mju_quatIntegrate(out, np.asarray(rotvec, dtype=float), 1.0)
-    return out
-
-
-def _rotvec_from_quat(q: np.ndarray) -> np.ndarray:
-    """Rotation vector (rad, angle in [0, π]) of a unit wxyz quaternion."""
-    out = np.empty(3)
-    mujoco.mju_quat2Vel(out, q if q[0] >= 0.0 else -q, 1.0)
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -658,13 +625,13 @@ class WaypointOperator(_Perturbed):
             else:
                 p_next = p_prev
             if waypoint.rotvec is not None:
-                q_next = _quat_mul(self._start.wxyz, _quat_from_rotvec(waypoint.rotvec))
+                q_next = quat_mul(self._start.wxyz, quat_from_rotvec(waypoint.rotvec))
                 q_next = q_next / np.linalg.norm(q_next)
             else:
                 q_next = q_prev
             if float(np.dot(q_next, q_prev)) < 0.0:
                 q_next = -q_next  # shortest path, and a sign-continuous quaternion
-            rotvec = _rotvec_from_quat(_quat_mul(_quat_conj(q_prev), q_next))
+            rotvec = rotvec_from_quat(quat_mul(quat_conj(q_prev), q_next))
             length = max(
                 float(np.linalg.norm(p_next - p_prev)) / self.speed,
                 float(np.linalg.norm(rotvec)) / self.angular_speed,
@@ -711,7 +678,7 @@ class WaypointOperator(_Perturbed):
             return HandlePose._trusted(segment.p1.copy(), segment.q1.copy())
         s = elapsed / segment.length
         position = (1.0 - s) * segment.p0 + s * segment.p1
-        wxyz = _quat_mul(segment.q0, _quat_from_rotvec(s * segment.rotvec))
+        wxyz = quat_mul(segment.q0, quat_from_rotvec(s * segment.rotvec))
         return HandlePose._trusted(position, wxyz)
 
 

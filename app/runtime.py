@@ -371,7 +371,7 @@ class SimulationRunner:
                     type=fixture.type_name,
                     frame=fixture.frame,
                     enabled=fixture.enabled,
-                    params=fixture.params(),
+                    params=fixture.params_view(),
                     error=float(error),
                     violation=float(violation),
                     tolerance=float(fixture.tolerance),
@@ -399,7 +399,7 @@ class SimulationRunner:
             status=state.status,
             solve_time=state.solve_time,
             contact_force=state.contact_force,
-            orientation_error=session.orientation_error(state.tip_wxyz),
+            orientation_error=session.orientation_error(),
             fixtures=tuple(fixtures),
             controller={
                 "gain": params.gain,

@@ -14,7 +14,6 @@ is then the one owner of MuJoCo's data.
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -29,10 +28,11 @@ from .errors import ExerciseError, FixtureParameterError, InvalidPoseError, Unkn
 from .exercise import Exercise, load_exercise
 from .fixtures import Fixture, SurfaceFixture, make_fixture
 from .force import ForceParams, ForceRegulator
-from .model import TIP_SITE, load_model, site_id
+from .model import TIP_SITE, load_model
 from .operators import HandlePose, Operator, make_operator
 from .realism import Realism
 from .recording import STATUS_CODES, Recorder, summarize, write_summary
+from .rotations import rotate_world, rotation_angle
 from .simulation import Simulation
 from .stratus import StratusMeter, meter_from_spec
 
@@ -90,7 +90,6 @@ class Session:
         self.force_regulator: ForceRegulator | None = None
         if exercise.force:
             self.force_regulator = self._make_force_regulator(exercise)
-        self._tip = site_id(model, TIP_SITE)
         p_start, R_start = self._tip_pose()
         self.R_world_start = R_start.copy()
         self.stratus: StratusMeter | None = None
@@ -217,15 +216,11 @@ class Session:
             self._handle = self.operator.handle_pose(self._t_operator)
             self._t_operator += dt
         elif self._velocity is not None:
-            v, w = self._velocity
-            wxyz = self._handle.wxyz.copy()
-            speed = float(np.linalg.norm(w))
-            if speed > 0.0:
-                # World-frame angular velocity: q ← exp(w·dt) ⊗ q.
-                dq = np.zeros(4)
-                mujoco.mju_axisAngle2Quat(dq, w / speed, speed * dt)
-                mujoco.mju_mulQuat(wxyz, dq, self._handle.wxyz)
-            self._handle = HandlePose(position=self._handle.position + v * dt, wxyz=wxyz)
+            v, w = self._velocity  # world frame: q ← exp(w·dt) ⊗ q
+            self._handle = HandlePose(
+                position=self._handle.position + v * dt,
+                wxyz=rotate_world(self._handle.wxyz, w * dt),
+            )
 
     def step(self) -> StepResult:
         """One control cycle: handle → QP → joint servos → physics, recorded."""
@@ -240,7 +235,7 @@ class Session:
         q_measured = self.realism.measure(q)
         result = self.controller.step(q_measured, self._handle.position, self._handle.wxyz)
         p, R = self._tip_pose()
-        wxyz = _wxyz(R)
+        wxyz = self.controller.tip_wxyz  # computed by the step already
         if self.stratus is not None:
             self.stratus.update(t, p, R)
         self._last_time, self._last_force = t, force
@@ -282,7 +277,7 @@ class Session:
         p, R = self._tip_pose()
         last = self._last
         return SessionState(
-            time=float(data.time) if last is None else self._last_time,
+            time=self._last_time,
             q=data.qpos.copy(),
             tip_position=p.copy(),
             tip_wxyz=_wxyz(R),
@@ -296,12 +291,9 @@ class Session:
             solve_time=last.solve_time if last else 0.0,
         )
 
-    def orientation_error(self, wxyz: np.ndarray) -> float:
-        """Angle [rad] between an orientation (wxyz) and the probe's start orientation."""
-        R = np.zeros(9)
-        mujoco.mju_quat2Mat(R, np.asarray(wxyz, dtype=float))
-        cos = (float(np.trace(self.R_world_start.T @ R.reshape(3, 3))) - 1.0) / 2.0
-        return math.acos(min(1.0, max(-1.0, cos)))
+    def orientation_error(self) -> float:
+        """Angle [rad] between the probe's orientation now and at the start."""
+        return rotation_angle(self.R_world_start, self._tip_pose()[1])
 
     def summary(self) -> dict[str, Any]:
         """Metrics of everything stepped so far (see `recording.summarize`)."""

@@ -96,10 +96,6 @@ class Simulation:
         self.data.ctrl[:] = q_ref + dq * (self._lead - 0.5)
         mujoco.mj_step(self.model, self.data, nstep=self.substeps)
 
-    def site_pose(self, site: int) -> tuple[np.ndarray, np.ndarray]:
-        """(position [m], rotation matrix) of a site in the world frame, copies."""
-        return self.data.site_xpos[site].copy(), self.data.site_xmat[site].reshape(3, 3).copy()
-
     def probe_contact_force(self) -> float:
         """Total normal force [N] on the probe footprint from every contact it is in."""
         data = self.data

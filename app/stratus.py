@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ExerciseError
+from .rotations import rotation_angle
 
 
 @dataclass
@@ -92,9 +93,7 @@ class StratusMeter:
         along, axial_raw, elevation_raw = (self._axes @ (p_world_probe - self.point)).tolist()
         axial = axial_raw - along * self._line_in_axial
         elevational = elevation_raw - along * self._line_in_elevation
-        # trace(R_idealᵀ R) as one elementwise product.
-        cos = (float((self.R_ideal * R_world_probe).sum()) - 1.0) / 2.0
-        rotation = math.acos(min(1.0, max(-1.0, cos)))
+        rotation = rotation_angle(self.R_ideal, R_world_probe)
         self.last = (axial, elevational, rotation)
         if t < self.start:
             return
