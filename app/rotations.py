@@ -36,6 +36,13 @@ def rotvec_from_quat(q: np.ndarray) -> np.ndarray:
     return out
 
 
+def quat_to_mat(wxyz: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) of a wxyz quaternion."""
+    R = np.empty(9)
+    mujoco.mju_quat2Mat(R, np.asarray(wxyz, dtype=float))
+    return R.reshape(3, 3)
+
+
 def rotate_world(wxyz: np.ndarray, rotvec_world: np.ndarray) -> np.ndarray:
     """The orientation wxyz turned by a world-frame rotation vector [rad]: exp(r) ⊗ q."""
     return quat_mul(quat_from_rotvec(rotvec_world), wxyz)

@@ -23,6 +23,7 @@ import numpy as np
 from .controller import ControllerParams, validate_pose
 from .errors import FixtureParameterError, ScanguideError
 from .exercise import list_exercises, load_exercise
+from .force import ForceParams
 from .session import Session
 
 FixtureState = Literal["satisfied", "active", "violated", "disabled"]
@@ -37,6 +38,8 @@ LIVE_PARAMS: dict[str, tuple[float, float]] = {
 
 #: A browser that stops sending drag updates loses the handle after this long, [s].
 HANDLE_HOLD_TIMEOUT = 1.0
+
+DEFAULT_FORCE_PARAMS = ForceParams()
 
 #: GIL switch interval while the simulation thread runs, [s].
 GIL_SWITCH_INTERVAL = 0.0005
@@ -412,7 +415,12 @@ class SimulationRunner:
             cycles=self._cycles,
             overruns=self._overruns,
             force_target=regulator.params.target if regulator is not None else None,
-            force_warning=regulator.warning if regulator is not None else False,
+            # Without a force law the warning still applies, at the default threshold.
+            force_warning=(
+                regulator.warning
+                if regulator is not None
+                else state.contact_force > DEFAULT_FORCE_PARAMS.warn
+            ),
             stratus=self._stratus(session),
             body_xpos=_readonly(data.xpos.copy()),
             body_xmat=_readonly(data.xmat.copy()),

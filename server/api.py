@@ -45,7 +45,6 @@ def snapshot_json(snapshot: Snapshot) -> dict[str, Any]:
         },
         "status": snapshot.status,
         "solve_time_us": snapshot.solve_time * 1e6,
-        "contact_force_n": snapshot.contact_force,
         "force": {
             "contact_n": snapshot.contact_force,
             "target_n": snapshot.force_target,
@@ -198,8 +197,8 @@ def create_app(
     def image() -> Response:
         if imaging is None:
             raise HTTPException(status_code=503, detail="imaging is not running in this server")
-        frame = imaging.latest
-        png = imaging.png()
+        frame = imaging.latest  # one frame for both the pixels and the headers
+        png = imaging.png(frame) if frame is not None else None
         if frame is None or png is None:
             return Response(status_code=204, headers={"X-Contact": "none"})
         return Response(

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import random
-import socket
 import time
 from functools import partial
 from typing import Any
@@ -11,19 +10,6 @@ from typing import Any
 import numpy as np
 
 from app.runtime import SimulationRunner, Snapshot
-
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--ignore-gpu-blocklist",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-]
 
 
 def _reflects(snapshot: Snapshot, *, seq: int) -> bool:
@@ -47,27 +33,20 @@ def bench_handle_latency(runner: SimulationRunner, *, samples: int) -> dict[str,
     return {"p50": float(np.percentile(values, 50)), "p95": float(np.percentile(values, 95))}
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 def bench_realtime_with_browser(*, seconds: float) -> dict[str, Any]:
     """Share of 500 Hz control cycles that overran while one Chromium renders the 3-D view."""
     from playwright.sync_api import sync_playwright
 
+    from .browser import free_port, launch_chromium
     from .viser_app import ViserApp
 
     runner = SimulationRunner("stratus_line")
     runner.start()
-    app = ViserApp(runner, port=_free_port())
+    app = ViserApp(runner, port=free_port())
     app.start()
     try:
         with sync_playwright() as playwright:
-            browser = playwright.chromium.launch(
-                executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS
-            )
+            browser = launch_chromium(playwright)
             page = browser.new_page(viewport={"width": 1280, "height": 800})
             page.goto(app.url)
             page.wait_for_selector("canvas", timeout=30_000)

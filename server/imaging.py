@@ -17,12 +17,12 @@ import time
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
-import mujoco
 import numpy as np
 from PIL import Image
 
+from app.rotations import quat_to_mat
 from app.runtime import SimulationRunner
-from app.ultrasound import BModeImager, Phantom
+from app.ultrasound import MIN_CONTACT_FORCE, BModeImager, Phantom
 
 
 def _image_worker(conn: Connection, seed: int) -> None:
@@ -45,6 +45,12 @@ class Frame:
     pixels: np.ndarray | None
     tip_position: tuple[float, float, float]
     tip_wxyz: tuple[float, float, float, float]
+    contact_force: float = 0.0
+
+    @property
+    def inputs(self) -> tuple[object, ...]:
+        """What the image depends on: the tip pose and the contact force."""
+        return (self.tip_position, self.tip_wxyz, self.contact_force)
 
 
 class ImagingService:
@@ -108,12 +114,22 @@ class ImagingService:
     def render_now(self) -> Frame:
         """Synthesise the frame of the current snapshot (also what the thread does)."""
         snapshot = self.runner.latest
-        R = np.zeros(9)
-        mujoco.mju_quat2Mat(R, np.asarray(snapshot.tip_wxyz))
-        request = (np.asarray(snapshot.tip_position), R.reshape(3, 3), snapshot.contact_force)
-        if self._conn is None:  # not started: synthesise here
-            pixels = self.imager.image_or_none(*request)
-        else:
+        previous = self._frame
+        if previous is not None and previous.inputs == (
+            snapshot.tip_position,
+            snapshot.tip_wxyz,
+            snapshot.contact_force,
+        ):
+            return previous  # nothing moved (paused): the same image, not a new frame
+        if self._conn is None:
+            raise RuntimeError("the imaging service is not started")
+        pixels = None
+        if snapshot.contact_force >= MIN_CONTACT_FORCE:  # no contact: no image, no round trip
+            request = (
+                np.asarray(snapshot.tip_position),
+                quat_to_mat(np.asarray(snapshot.tip_wxyz)),
+                snapshot.contact_force,
+            )
             with self._request_lock:  # the thread and a caller may both ask
                 self._conn.send(request)
                 pixels = self._conn.recv()  # waits without the GIL
@@ -123,15 +139,15 @@ class ImagingService:
             pixels=pixels,
             tip_position=snapshot.tip_position,
             tip_wxyz=snapshot.tip_wxyz,
+            contact_force=snapshot.contact_force,
         )
         self._frame = frame
         self.frames += 1
         return frame
 
-    def png(self) -> bytes | None:
-        """PNG of the newest frame, or None without contact."""
-        frame = self._frame
-        if frame is None or frame.pixels is None:
+    def png(self, frame: Frame) -> bytes | None:
+        """PNG of a frame (cached for the newest), or None without contact."""
+        if frame.pixels is None:
             return None
         with self._lock:
             if self._png is None or self._png[0] != frame.seq:

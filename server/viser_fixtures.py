@@ -26,8 +26,8 @@ import mujoco
 import numpy as np
 import viser
 import viser.uplot
-from scipy.interpolate import make_interp_spline
 
+from app.fixtures.curve import chord_length_spline
 from app.runtime import FixtureSnapshot, Snapshot
 
 Rgb = tuple[int, int, int]
@@ -74,10 +74,9 @@ def curve_samples(params: Mapping[str, Any], *, spacing: float = CURVE_SPACING) 
     sampled every ``spacing`` [m] of parameter (64 to 4000 samples).
     """
     pts = np.asarray(params["points"], dtype=float) + np.asarray(params["offset"], dtype=float)
-    u = np.concatenate(([0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))))
-    spline = make_interp_spline(u, pts, k=int(params["degree"]))
-    count = int(min(max(math.ceil(u[-1] / spacing) + 1, 64), 4000))
-    return np.asarray(spline(np.linspace(0.0, u[-1], count)))
+    spline, length = chord_length_spline(pts, int(params["degree"]))
+    count = int(min(max(math.ceil(length / spacing) + 1, 64), 4000))
+    return np.asarray(spline(np.linspace(0.0, length, count)))
 
 
 def cone_mesh(
@@ -251,11 +250,6 @@ class FixtureLayer:
                     continue
                 if np.max(np.abs(np.asarray(drawing.root.position) - p)) > 1e-6:
                     drawing.root.position = p
-
-    def clear(self) -> None:
-        for drawing in self.drawings.values():
-            drawing.remove()
-        self.drawings.clear()
 
 
 class ErrorPlot:

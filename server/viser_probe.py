@@ -35,7 +35,10 @@ import numpy as np
 import viser
 from PIL import Image, ImageDraw
 
+from app.force import ForceParams
+from app.rotations import quat_to_mat
 from app.runtime import Snapshot
+from app.ultrasound import IMAGE_DEPTH, IMAGE_WIDTH, MIN_CONTACT_FORCE
 
 from .imaging import Frame, ImagingService
 
@@ -46,14 +49,12 @@ OVERLAY_NODE = "/probe_overlay"
 BMODE_NODE = f"{OVERLAY_NODE}/bmode"
 FORCE_NODE = f"{OVERLAY_NODE}/force"
 
-IMAGE_WIDTH = 0.040  # [m] along probe x (BModeImager's default field of view)
-IMAGE_DEPTH = 0.060  # [m] along probe z
 #: Rotation probe -> image-plane node: Rx(+90°) (see the module docstring).
 Q_PROBE_PLANE = (math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0)
 
 FORCE_SCALE = 0.004  # [m/N] of arrow length
-FORCE_MIN = 0.05  # [N]: below this, no arrow
-FORCE_WARNING = 20.0  # [N]
+FORCE_MIN = MIN_CONTACT_FORCE  # [N]: below this, no arrow (and no image)
+FORCE_WARNING = ForceParams().warn  # [N]: the arrow turns red above the force law's warning
 FORCE_COLORS: dict[str, Rgb] = {
     "ok": (46, 160, 67),
     "high": (245, 166, 35),
@@ -79,10 +80,7 @@ def force_color(force: float) -> Rgb:
     return FORCE_COLORS["ok"]
 
 
-def quat_matrix(wxyz: Any) -> np.ndarray:
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, np.asarray(wxyz, dtype=float))
-    return R.reshape(3, 3)
+quat_matrix = quat_to_mat  # the name the views and their tests use
 
 
 def plane_pose(tip_position: Any, tip_wxyz: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -106,7 +104,7 @@ def force_markdown(snapshot: Snapshot) -> str:
     text = f"contact force: **{snapshot.contact_force:.2f} N**"
     if snapshot.force_target is not None:
         text += f" · target {snapshot.force_target:.1f} N"
-    if snapshot.force_warning or snapshot.contact_force > FORCE_WARNING:
+    if snapshot.force_warning:  # the runtime decides, with the exercise's own threshold
         text += f"\n\n**WARNING: contact force above {FORCE_WARNING:.0f} N**"
     return text
 
@@ -164,8 +162,6 @@ class ProbeView:
         self._placeholder = placeholder(self._display)
         self._frame_seq = -1
         self._image_time = -math.inf
-        #: Whether the panel shows a live frame (False: the placeholder).
-        self.live = False
         #: The newest frame shown (None before the first).
         self.shown: Frame | None = None
 
@@ -215,16 +211,21 @@ class ProbeView:
         if slow:
             self._sync_readouts(snapshot)
 
+    @property
+    def live(self) -> bool:
+        """Whether the panel shows a live frame (False: the placeholder)."""
+        return self.shown is not None and self.shown.pixels is not None
+
     def show_frame(self, frame: Frame) -> None:
         """Put one B-mode frame in the panel and on the plane (at the frame's own tip pose)."""
+        was_live = self.live
         self._frame_seq = frame.seq
-        self.shown = frame
         if frame.pixels is None:
-            if self.live:
-                self.live = False
+            if was_live:
                 self.plane.visible = False
                 self.image.image = self._placeholder
                 self.caption.content = NO_IMAGE
+            self.shown = frame
             return
         position, wxyz = plane_pose(frame.tip_position, frame.tip_wxyz)
         self.plane.position = position
@@ -233,13 +234,14 @@ class ProbeView:
         rows, cols = self._display
         shown = Image.fromarray(frame.pixels).resize((cols, rows), Image.Resampling.BILINEAR)
         self.image.image = np.asarray(shown)
-        if not self.live:
-            self.live = True
+        if not was_live:
             self.plane.visible = True
             self.caption.content = (
                 f"{IMAGE_WIDTH * 1e3:.0f} mm wide × {IMAGE_DEPTH * 1e3:.0f} mm deep,"
                 " footprint at the top"
             )
+        # Last: a reader that sees this frame also sees the plane and image it produced.
+        self.shown = frame
 
     def _show_force(self, snapshot: Snapshot) -> None:
         force = snapshot.contact_force

@@ -19,6 +19,8 @@ import viser
 from mjviser import ViserMujocoScene
 from mjviser.conversions import create_primitive_mesh
 
+from app.model import site_id
+from app.rotations import quat_to_mat
 from app.runtime import Snapshot
 
 DragPhase = Literal["start", "update", "end"]
@@ -136,6 +138,7 @@ class RobotView:
 
     def __init__(self, server: viser.ViserServer, model: mujoco.MjModel) -> None:
         self.model = model
+        self._sites: dict[str, tuple[int, np.ndarray, np.ndarray]] = {}
         # The gel phantoms are drawn translucent by us (mjviser's merged meshes are opaque):
         # the B-mode plane and the force arrow sit inside them.
         shown = copy.copy(model)
@@ -167,15 +170,18 @@ class RobotView:
         Raises:
             KeyError: The model has no such site.
         """
-        sid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, site)
-        if sid < 0:
-            raise KeyError(site)
-        body = int(self.model.site_bodyid[sid])
+        cached = self._sites.get(site)
+        if cached is None:  # the body and the fixed site-in-body pose, looked up once
+            sid = site_id(self.model, site)  # UnknownNameError is a KeyError
+            cached = self._sites[site] = (
+                int(self.model.site_bodyid[sid]),
+                self.model.site_pos[sid].copy(),
+                quat_to_mat(self.model.site_quat[sid]),
+            )
+        body, p_body_site, R_body_site = cached
         R_world_body = snapshot.body_xmat[body].reshape(3, 3)
-        R_body_site = np.zeros(9)
-        mujoco.mju_quat2Mat(R_body_site, self.model.site_quat[sid])
-        p = snapshot.body_xpos[body] + R_world_body @ self.model.site_pos[sid]
-        return p, R_world_body @ R_body_site.reshape(3, 3)
+        p = snapshot.body_xpos[body] + R_world_body @ p_body_site
+        return p, R_world_body @ R_body_site
 
 
 @dataclasses.dataclass(frozen=True)

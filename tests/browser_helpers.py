@@ -10,10 +10,8 @@ viser's world (z up) to three.js's (y up), so world points go through `root.loca
 
 from __future__ import annotations
 
-import glob
 import io
 import math
-import os
 import socket
 import time
 from collections.abc import Sequence
@@ -21,43 +19,11 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from playwright.sync_api import Browser, ConsoleMessage, Page, Playwright
+from playwright.sync_api import ConsoleMessage, Page
 from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 
-CHROMIUM = "/usr/bin/chromium"  # Debian's: Playwright's own browser builds can't be downloaded.
-
-# Keep the browser off the network and from throttling a page it thinks is in the background.
-BASE_ARGS = [
-    "--no-sandbox",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-    "--disable-quic",
-    "--disable-renderer-backgrounding",
-    "--disable-background-timer-throttling",
-]
-# WebGL without a GPU. Mesa's llvmpipe through ANGLE's EGL backend (surfaceless, headless) is
-# ~10x faster here than SwiftShader: with viser's scene redrawn at the server's rate, SwiftShader
-# keeps the GPU process saturated and each input event or screenshot waits seconds for a frame.
-LLVMPIPE_ARGS = ["--use-gl=angle", "--use-angle=gl-egl", "--ignore-gpu-blocklist"]
-SWIFTSHADER_ARGS = [
-    "--use-angle=swiftshader",
-    "--enable-unsafe-swiftshader",
-    "--ignore-gpu-blocklist",
-]
-
-
-def _has_llvmpipe() -> bool:
-    # libgl1-mesa-dri (a Recommends of Debian's chromium) and libegl-mesa0.
-    return bool(glob.glob("/usr/lib/*/dri/swrast_dri.so")) and bool(
-        glob.glob("/usr/lib/*/libEGL_mesa.so.0")
-    )
-
-
-# SCANGUIDE_BROWSER_GL=swiftshader|llvmpipe forces one (to compare, or if one misrenders).
-_GL = os.environ.get("SCANGUIDE_BROWSER_GL") or ("llvmpipe" if _has_llvmpipe() else "swiftshader")
-CHROMIUM_ARGS = BASE_ARGS + (LLVMPIPE_ARGS if _GL == "llvmpipe" else SWIFTSHADER_ARGS)
+# Chromium, its flags and free ports are shared with the benchmark (server/bench.py).
+from server.browser import CHROMIUM, CHROMIUM_ARGS, free_port, launch_chromium  # noqa: E402, F401
 
 VIEWPORT = {"width": 1280, "height": 800}
 
@@ -66,17 +32,7 @@ VIEWPORT = {"width": 1280, "height": 800}
 GRAB_FRACTION = 0.88
 
 
-def launch_chromium(playwright: Playwright) -> Browser:
-    return playwright.chromium.launch(executable_path=CHROMIUM, headless=True, args=CHROMIUM_ARGS)
-
-
 # ----- ports -------------------------------------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def port_is_free(port: int, host: str = "127.0.0.1") -> bool:

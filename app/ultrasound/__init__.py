@@ -7,7 +7,7 @@ frame = imager.image_or_none(p_world_tip, R_world_tip, contact_force=5.0)  # uin
 
 from ._validate import UltrasoundParameterError
 from .bench import R_SWEEP, bench_bmode
-from .bmode import HEADROOM_DB, BModeImager
+from .bmode import HEADROOM_DB, IMAGE_DEPTH, IMAGE_WIDTH, MIN_CONTACT_FORCE, BModeImager
 from .phantom import (
     CURVED_LAYOUT,
     FLAT_LAYOUT,
@@ -23,6 +23,9 @@ __all__ = [
     "CURVED_LAYOUT",
     "FLAT_LAYOUT",
     "HEADROOM_DB",
+    "IMAGE_DEPTH",
+    "IMAGE_WIDTH",
+    "MIN_CONTACT_FORCE",
     "R_SWEEP",
     "SCENE_LAYOUT",
     "TISSUE_ATTENUATION",

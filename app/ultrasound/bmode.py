@@ -22,6 +22,12 @@ from .phantom import Phantom
 # bright tail (≈ +6 dB) is not clipped; the wire (≈ +30 dB) saturates.
 HEADROOM_DB = 24.0
 
+#: Default field of view: 40 mm along the array (lateral), 60 mm deep, [m].
+IMAGE_WIDTH = 0.040
+IMAGE_DEPTH = 0.060
+#: Below this contact force [N] there is no acoustic coupling, so no image.
+MIN_CONTACT_FORCE = 0.05
+
 
 class BModeImager:
     """B-mode images of a phantom for a linear probe.
@@ -51,8 +57,8 @@ class BModeImager:
         self,
         phantom: Phantom,
         *,
-        width: float = 0.040,
-        depth: float = 0.060,
+        width: float = IMAGE_WIDTH,
+        depth: float = IMAGE_DEPTH,
         shape: tuple[int, int] = (256, 256),
         frequency: float = 5e6,
         sound_speed: float = 1540.0,
@@ -204,7 +210,7 @@ class BModeImager:
         p_world_probe: np.ndarray,
         R_world_probe: np.ndarray,
         contact_force: float,
-        min_force: float = 0.05,
+        min_force: float = MIN_CONTACT_FORCE,
     ) -> np.ndarray | None:
         """The image if the probe presses on the gel with at least min_force [N], else None.
 

@@ -254,14 +254,6 @@ class Phantom:
         coherent *= gel
         return echo, atten, coherent
 
-    def scatterers(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Complex scatterer amplitude at world points (complex64), before any attenuation.
-
-        Speckle × echogenicity, plus the coherent amplitude of specular reflectors.
-        """
-        echo, _, coherent = self.properties(x, y, z)
-        return self.speckle(x, y, z) * echo + coherent
-
 
 def _corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """The 8 corners (8, 3) of the box [lo, hi]."""
