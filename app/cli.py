@@ -171,11 +171,25 @@ def _cmd_report(args: argparse.Namespace) -> int:
     from .training.report import write_report
     from .training.store import TrainingStore, default_db_path
 
+    formats = tuple(args.format or ("html",))
     with TrainingStore(Path(args.db or default_db_path())) as store:
         data = report_data(store, args.attempt)
-    for path in write_report(data, Path(args.out)):
+    for path in write_report(data, Path(args.out), formats):
         print(f"wrote {path}")
     return EXIT_OK
+
+
+def _report_formats(text: str) -> list[str]:
+    """``--format html,png,pdf``: a comma-separated list of REPORT_FORMATS."""
+    from .training.report import REPORT_FORMATS
+
+    formats = [part.strip() for part in text.split(",")]
+    bad = [f for f in formats if f not in REPORT_FORMATS]
+    if bad:
+        raise argparse.ArgumentTypeError(
+            f"unknown report format {bad[0]!r}; valid formats: {', '.join(REPORT_FORMATS)}"
+        )
+    return formats
 
 
 def _cmd_export(args: argparse.Namespace) -> int:
@@ -311,9 +325,18 @@ def build_parser() -> argparse.ArgumentParser:
     attempts.add_argument("--trainee", type=_seed, default=None, metavar="ID", help="only theirs")
     _db_option(attempts)
     attempts.set_defaults(func=_cmd_attempts)
-    report = sub.add_parser("report", help="write an attempt's report (HTML page and figures)")
+    report = sub.add_parser("report", help="write an attempt's report (HTML page, PNG or PDF)")
     report.add_argument("attempt", type=_seed, metavar="ATTEMPT", help="attempt id")
     report.add_argument("--out", required=True, metavar="DIR", help="folder to write into")
+    report.add_argument(
+        "--format",
+        type=_report_formats,
+        action="extend",
+        default=None,
+        metavar="FORMATS",
+        help="html (page and figures), png or pdf (one A4 page); a comma list or repeated "
+        "(default html)",
+    )
     _db_option(report)
     report.set_defaults(func=_cmd_report)
     export = sub.add_parser("export", help="export the training records as CSV or Parquet")

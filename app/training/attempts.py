@@ -112,10 +112,22 @@ class AttemptRecording:
 
 
 def report_data(store: TrainingStore, attempt_id: int, *, frames: int = 4) -> ReportData:
-    """What the report of a stored attempt shows: its samples against its exercise's plan."""
+    """What the report of a stored attempt shows: its samples against its exercise's plan.
+
+    The exercise is loaded with the overrides the attempt was run with (kept in its parameters
+    by `exercise_parameters`), so that the plan and the tolerance band are the ones it ran.
+    """
+    from .errors import RecordValueError
+
     attempt = store.attempt(attempt_id)
     trainee = store.trainee(attempt.trainee_id)
-    exercise = load_exercise(attempt.exercise)
+    overrides = attempt.parameters.get("overrides", [])
+    if not isinstance(overrides, list) or not all(isinstance(o, str) for o in overrides):
+        raise RecordValueError(
+            f"attempt {attempt.id}: parameters.overrides must be a list of key=value strings, "
+            f"got {overrides!r:.200}"
+        )
+    exercise = load_exercise(attempt.exercise, overrides)
     plan = exercise_plan(exercise)
     trace = stored_trace(store, attempt_id)
     samples = store.samples(attempt_id)
@@ -151,10 +163,17 @@ def report_data(store: TrainingStore, attempt_id: int, *, frames: int = 4) -> Re
 
 
 def _guiding_tolerance(exercise: Exercise) -> float | None:
-    """The tolerance [m] of the exercise's first tip-position fixture (the band to draw)."""
+    """The tolerance [m] of the exercise's first enabled tip-position fixture (the band to draw).
+
+    A fixture turned off (e.g. by an override, ``fixtures.lateral_line.enabled=false``) guides
+    nothing: it draws no band.
+    """
     from app.fixtures.registry import make_fixture
 
     for spec in exercise.fixtures:
-        if spec.get("frame") == "probe_tip" and spec.get("type") in ("line", "curve", "surface"):
-            return float(make_fixture(spec).tolerance)
+        if spec.get("frame") != "probe_tip" or spec.get("type") not in ("line", "curve", "surface"):
+            continue
+        fixture = make_fixture(spec)
+        if fixture.enabled:
+            return float(fixture.tolerance)
     return None

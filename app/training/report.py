@@ -18,12 +18,14 @@ from __future__ import annotations
 import base64
 import html
 import io
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from matplotlib.gridspec import SubplotSpec
 from PIL import Image
 
 from app.errors import ScanguideError
@@ -116,10 +118,7 @@ def _png(figure: Figure) -> bytes:
     return buffer.getvalue()
 
 
-def error_figure(data: ReportData) -> bytes:
-    """Path error [mm] against time [s], with the tolerance band."""
-    figure = Figure(figsize=_SIZE, layout="constrained")
-    ax = figure.add_subplot()
+def _draw_error(ax: Axes, data: ReportData) -> None:
     ax.plot(data.t, np.asarray(data.path_error) * 1e3, color="#1f77b4", lw=1.2, label="tip")
     if data.path_tolerance is not None:
         tol = data.path_tolerance * 1e3
@@ -129,13 +128,9 @@ def error_figure(data: ReportData) -> bytes:
     ax.set_ylim(bottom=0.0)
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right")
-    return _png(figure)
 
 
-def force_figure(data: ReportData) -> bytes:
-    """Contact force [N] against time [s], with the comfortable band and the warning line."""
-    figure = Figure(figsize=_SIZE, layout="constrained")
-    ax = figure.add_subplot()
+def _draw_force(ax: Axes, data: ReportData) -> None:
     lo, hi = COMFORTABLE_FORCE
     ax.axhspan(lo, hi, color="#2ca02c", alpha=0.15, label=f"comfortable {lo:g}–{hi:g} N")
     ax.axhline(
@@ -147,13 +142,9 @@ def force_figure(data: ReportData) -> bytes:
     ax.set_ylim(bottom=0.0, top=max(WARNING_FORCE * 1.2, float(np.max(data.force)) * 1.1))
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right")
-    return _png(figure)
 
 
-def path_figure(data: ReportData) -> bytes:
-    """The tip's path from above against the plan (world x, y in mm, equal axes)."""
-    figure = Figure(figsize=(4.8, 4.8), layout="constrained")
-    ax = figure.add_subplot()
+def _draw_path(ax: Axes, data: ReportData) -> None:
     plan = np.asarray(data.plan_xy) * 1e3
     tip = np.asarray(data.tip_xy) * 1e3
     ax.plot(plan[:, 0], plan[:, 1], color="#7f7f7f", lw=6, alpha=0.4, label="plan")
@@ -165,6 +156,26 @@ def path_figure(data: ReportData) -> bytes:
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     ax.legend(loc="best")
+
+
+def error_figure(data: ReportData) -> bytes:
+    """Path error [mm] against time [s], with the tolerance band."""
+    figure = Figure(figsize=_SIZE, layout="constrained")
+    _draw_error(figure.add_subplot(), data)
+    return _png(figure)
+
+
+def force_figure(data: ReportData) -> bytes:
+    """Contact force [N] against time [s], with the comfortable band and the warning line."""
+    figure = Figure(figsize=_SIZE, layout="constrained")
+    _draw_force(figure.add_subplot(), data)
+    return _png(figure)
+
+
+def path_figure(data: ReportData) -> bytes:
+    """The tip's path from above against the plan (world x, y in mm, equal axes)."""
+    figure = Figure(figsize=(4.8, 4.8), layout="constrained")
+    _draw_path(figure.add_subplot(), data)
     return _png(figure)
 
 
@@ -233,6 +244,129 @@ def figures(data: ReportData) -> dict[str, bytes]:
     }
 
 
+#: The printable report: one A4 page, portrait [in], and the PNG's resolution [dots per inch].
+A4_INCHES = (8.27, 11.69)
+DOCUMENT_DPI = 110
+#: The files `write_report` can write.
+REPORT_FORMATS: tuple[str, ...] = ("html", "png", "pdf")
+
+
+def _draw_header(ax: Axes, data: ReportData) -> None:
+    ax.set_axis_off()
+    score = "not scored" if data.score is None else f"{data.score:.1f} / 100"
+    ax.text(0.0, 1.0, data.title, fontsize=14, fontweight="bold", va="top", wrap=True)
+    ax.text(0.0, 0.55, score, fontsize=22, fontweight="bold", va="top", color="#1f77b4")
+    facts = "   ·   ".join(f"{label}: {value}" for label, value in data.facts)
+    ax.text(0.0, 0.05, facts, fontsize=9, va="bottom", color="#444444")
+
+
+def _draw_score_table(ax: Axes, data: ReportData) -> None:
+    ax.set_axis_off()
+    ax.set_title("score breakdown", fontsize=10, loc="left")
+    if not data.breakdown:
+        ax.text(0.0, 0.9, "not scored", fontsize=10, va="top")
+        return
+    rows = [
+        [term.name, f"{term.points:.1f}", f"{term.maximum:g}", term.detail]
+        for term in data.breakdown
+    ]
+    total = sum(term.points for term in data.breakdown)
+    rows.append(["total", f"{total:.1f}", f"{sum(t.maximum for t in data.breakdown):g}", ""])
+    table = ax.table(
+        cellText=rows,
+        colLabels=["term", "points", "max", "measured"],
+        colWidths=[0.34, 0.16, 0.12, 0.38],
+        cellLoc="left",
+        loc="upper center",
+    )
+    table.auto_set_font_size(False)
+    table.set_fontsize(8)
+    table.scale(1.0, 1.3)
+    for (row, _), cell in table.get_celld().items():
+        cell.set_edgecolor("#cccccc")
+        if row == 0 or row == len(rows):
+            cell.set_text_props(fontweight="bold")
+
+
+def _draw_frames(figure: Figure, spec: SubplotSpec, data: ReportData) -> None:
+    frames = list(data.frames)
+    if not frames:
+        ax = figure.add_subplot(spec)
+        ax.set_axis_off()
+        ax.set_title("B-mode along the sweep", fontsize=10, loc="left")
+        ax.text(0.0, 0.5, "No contact with the skin: no image.", fontsize=10)
+        return
+    grid = spec.subgridspec(1, len(frames))
+    for i, frame in enumerate(frames):
+        ax = figure.add_subplot(grid[0, i])
+        ax.imshow(np.asarray(frame.pixels), cmap="gray", vmin=0, vmax=255, aspect="auto")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_xlabel(f"t = {frame.t:.1f} s", fontsize=8)
+        if i == 0:
+            ax.set_title("B-mode along the sweep", fontsize=10, loc="left")
+
+
+def report_document(data: ReportData) -> Figure:
+    """The whole report on one A4 page (portrait), for PNG and PDF export.
+
+    Header (title, total, facts), the score breakdown as a table (points of each term's
+    maximum), the path from above against the plan, the path error [mm] against time [s] with
+    the tolerance band, the contact force [N] against time with the comfortable 2–15 N band
+    and the 20 N warning line, and a strip of B-mode frames. Drawn on its own Figure (no
+    pyplot state): safe to make on any thread.
+    """
+    figure = Figure(figsize=A4_INCHES, layout="constrained")
+    grid = figure.add_gridspec(5, 2, height_ratios=[0.8, 2.4, 1.6, 1.6, 1.5])
+    _draw_header(figure.add_subplot(grid[0, :]), data)
+    _draw_score_table(figure.add_subplot(grid[1, 0]), data)
+    path = figure.add_subplot(grid[1, 1])
+    _draw_path(path, data)
+    path.set_title("path from above", fontsize=10, loc="left")
+    error = figure.add_subplot(grid[2, :])
+    _draw_error(error, data)
+    error.set_title("distance to the planned path", fontsize=10, loc="left")
+    force = figure.add_subplot(grid[3, :])
+    _draw_force(force, data)
+    force.set_title("contact force", fontsize=10, loc="left")
+    _draw_frames(figure, grid[4, :], data)
+    return figure
+
+
+def report_png(data: ReportData) -> bytes:
+    """The report page (`report_document`) as a PNG, A4 at DOCUMENT_DPI."""
+    buffer = io.BytesIO()
+    report_document(data).savefig(buffer, format="png", dpi=DOCUMENT_DPI)
+    return buffer.getvalue()
+
+
+def report_pdf(data: ReportData) -> bytes:
+    """The report page (`report_document`) as a one-page A4 PDF (vector plots)."""
+    buffer = io.BytesIO()
+    report_document(data).savefig(
+        buffer,
+        format="pdf",
+        dpi=DOCUMENT_DPI,  # of the embedded B-mode images
+        metadata={"Title": data.title, "Creator": "scanguide", "CreationDate": None},
+    )
+    return buffer.getvalue()
+
+
+def check_formats(formats: Iterable[str]) -> tuple[str, ...]:
+    """The report formats, each once, in order (raises ReportError naming a bad one)."""
+    chosen: list[str] = []
+    for fmt in formats:
+        if fmt not in REPORT_FORMATS:
+            raise ReportError(
+                f"unknown report format {fmt!r}; valid formats: {list(REPORT_FORMATS)}"
+            )
+        if fmt not in chosen:
+            chosen.append(fmt)
+    if not chosen:
+        raise ReportError(f"no report format given; valid formats: {list(REPORT_FORMATS)}")
+    return tuple(chosen)
+
+
 def _img(png: bytes, alt: str) -> str:
     encoded = base64.b64encode(png).decode("ascii")
     return f'<img alt="{html.escape(alt)}" src="data:image/png;base64,{encoded}">'
@@ -295,13 +429,32 @@ def report_html(data: ReportData) -> str:
 """
 
 
-def write_report(data: ReportData, out_dir: Path) -> list[Path]:
-    """Write ``report.html`` and each figure as a PNG into ``out_dir``; returns the paths."""
+def write_report(data: ReportData, out_dir: Path, formats: Sequence[str] = ("html",)) -> list[Path]:
+    """Write the report into ``out_dir`` in each of ``formats``; returns the paths written.
+
+    Args:
+        data: The report.
+        out_dir: Folder to write into (created if missing).
+        formats: Any of REPORT_FORMATS: ``"html"`` writes ``report.html`` and each figure as a
+            PNG (``error.png``, …), ``"png"`` the A4 page ``report.png``, ``"pdf"`` ``report.pdf``.
+
+    Raises:
+        ReportError: An unknown format (nothing is written).
+    """
+    chosen = check_formats(formats)
     out_dir.mkdir(parents=True, exist_ok=True)
-    written = [out_dir / "report.html"]
-    written[0].write_text(report_html(data), encoding="utf-8")
-    for name, png in figures(data).items():
-        path = out_dir / f"{name}.png"
-        path.write_bytes(png)
-        written.append(path)
+    written: list[Path] = []
+    for fmt in chosen:
+        if fmt == "html":
+            page = out_dir / "report.html"
+            page.write_text(report_html(data), encoding="utf-8")
+            written.append(page)
+            for name, png in figures(data).items():
+                path = out_dir / f"{name}.png"
+                path.write_bytes(png)
+                written.append(path)
+        else:
+            path = out_dir / f"report.{fmt}"
+            path.write_bytes(report_png(data) if fmt == "png" else report_pdf(data))
+            written.append(path)
     return written
