@@ -118,6 +118,7 @@ def report_data(store: TrainingStore, attempt_id: int, *, frames: int = 4) -> Re
     by `exercise_parameters`), so that the plan and the tolerance band are the ones it ran.
     """
     from .errors import RecordValueError
+    from .report import ReportError
 
     attempt = store.attempt(attempt_id)
     trainee = store.trainee(attempt.trainee_id)
@@ -129,8 +130,12 @@ def report_data(store: TrainingStore, attempt_id: int, *, frames: int = 4) -> Re
         )
     exercise = load_exercise(attempt.exercise, overrides)
     plan = exercise_plan(exercise)
-    trace = stored_trace(store, attempt_id)
     samples = store.samples(attempt_id)
+    if samples.t.size < 2:
+        raise ReportError(
+            f"attempt {attempt.id} has {samples.t.size} samples: too few for a report (at least 2)"
+        )
+    trace = stored_trace(store, attempt_id)
     tolerance = _guiding_tolerance(exercise) if attempt.guided else None
     score = attempt.score
     breakdown = [
