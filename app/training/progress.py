@@ -36,7 +36,7 @@ from .store import Attempt, Trainee, TrainingStore
 #: The state of a plan step for a trainee.
 StepState = Literal["passed", "current", "locked"]
 #: How the ladder marks each state.
-STATE_MARKS: dict[str, str] = {"passed": "✓", "current": "▶", "locked": "🔒"}
+STATE_MARKS: dict[str, str] = {"passed": "✓", "current": "▶", "locked": "○"}
 
 _DPI = 100
 _PLOT_SIZE = (6.4, 3.0)  # [in]
