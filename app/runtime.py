@@ -15,7 +15,7 @@ import queue
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future
 from concurrent.futures import TimeoutError as FutureTimeoutError
 from dataclasses import dataclass, field
@@ -462,9 +462,10 @@ class SimulationRunner:
     # ----- the simulation thread ----------------------------------------------------------
 
     @staticmethod
-    def new_session(name: str) -> Session:
-        """A session of the exercise as this runner keeps them (built on the caller's thread)."""
-        return Session(load_exercise(name), max_trace_rows=TRACE_ROWS)
+    def new_session(name: str, overrides: Sequence[str] = ()) -> Session:
+        """A session of the exercise (with ``--set``-style overrides) as this runner keeps
+        them (built on the caller's thread)."""
+        return Session(load_exercise(name, overrides), max_trace_rows=TRACE_ROWS)
 
     def _drain(self) -> None:
         while True:

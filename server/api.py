@@ -39,6 +39,8 @@ from .imaging import IMAGE_RESPONSES, ImagingService, image_response
 from .limits import MAX_BODY_BYTES, BodyLimitMiddleware
 from .schemas import ControllerPatch, ExerciseRequest, FixturePatch, HandleRequest, PauseRequest
 from .security import AccessMiddleware, AccessPolicy, session_id
+from .stations import AttemptHost, SharedRunnerHost
+from .training_pages import LiveAttempt, training_pages_router
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 STREAM_HZ = 50.0
@@ -122,6 +124,24 @@ def _holder(request: Request) -> str:
     return f"api-{session_id(request.headers)}"
 
 
+def live_attempts(host: AttemptHost) -> Callable[[], list[LiveAttempt]]:
+    """The instructor page's view of what runs where."""
+
+    def live() -> list[LiveAttempt]:
+        return [
+            LiveAttempt(
+                attempt_id=a.attempt_id,
+                trainee_id=a.trainee_id,
+                exercise=a.exercise,
+                guided=a.guided,
+                running_score=a.running_score,
+            )
+            for a in host.live()
+        ]
+
+    return live
+
+
 def create_app(
     runner: SimulationRunner,
     *,
@@ -130,6 +150,7 @@ def create_app(
     access: AccessPolicy | None = None,
     viser_alive: Callable[[], bool] | None = None,
     store: TrainingStore | None = None,
+    attempts: AttemptHost | None = None,
 ) -> FastAPI:
     """The FastAPI application over a running SimulationRunner (and its imaging service).
 
@@ -138,6 +159,7 @@ def create_app(
             ``Origin`` or from ``http://127.0.0.1:8000`` / ``localhost:8000``.
         viser_alive: Whether the 3-D view's server runs, for ``/api/health`` (None: no view).
         store: The training records (None: no trainees or attempts in this server).
+        attempts: Where attempts run (`server.stations`; None: in ``runner``, one at a time).
     """
     api = FastAPI(
         title="scanguide",
@@ -273,7 +295,9 @@ def create_app(
             return
 
     if store is not None:
-        api.include_router(training_router(runner, store))
+        host = attempts or SharedRunnerHost(runner, store, view_url=viser_url)
+        api.include_router(training_router(host, store))
+        api.include_router(training_pages_router(store, live_attempts=live_attempts(host)))
 
     @api.get("/", response_class=HTMLResponse)
     def index() -> str:

@@ -1,37 +1,44 @@
 """The training API and pages: trainees, attempts (recorded live), scores, samples, reports.
 
 An attempt runs and records from the moment it is created: a new session of its exercise (the
-scripted hand drives it until a client takes the handle) is swapped into the simulation thread
-with an `AttemptRecording` (100 Hz samples, written off the loop). Finishing it scores it from
-what was stored. This server runs one simulation: one attempt at a time (409 otherwise).
+scripted hand drives it until a client takes the handle) runs with an `AttemptRecording` (100 Hz
+samples, written off the loop). Finishing it scores it from what was stored. Where it runs is
+the `AttemptHost`'s business (`server.stations`): in `scanguide serve`, a station process per
+attempt with the trainee's own 3-D view (``view_url``); one attempt per trainee at a time.
 """
 
 from __future__ import annotations
 
 import html
 import math
+from pathlib import Path
 from typing import Annotated, Any
-from urllib.parse import quote
 
 from fastapi import APIRouter, HTTPException, Query
 from fastapi import Path as FastAPIPath
-from fastapi.responses import HTMLResponse
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.errors import UnknownNameError
 from app.exercise import list_exercises
-from app.runtime import SimulationRunner
-from app.training.attempts import AttemptRecording, report_data
+from app.training.attempts import report_data
 from app.training.compare import compare, comparison_html
+from app.training.curriculum import load_plan
 from app.training.errors import (
     AttemptEndedError,
     TraineeNameError,
     UnknownAttemptError,
     UnknownTraineeError,
 )
-from app.training.report import report_html
+from app.training.report import ReportError, report_html
 from app.training.store import Attempt, Trainee, TrainingStore
 
 from .http_errors import COMMAND_RESPONSES, error_responses, unprocessable
+from .stations import AttemptConflictError, AttemptHost, StationError
+
+#: The training plan whose steps `POST /api/attempts` accepts (scenes/plans/).
+PLAN = "stratus"
+_TRAINING_PAGE = Path(__file__).resolve().parent.parent / "static" / "training.html"
 
 _STRICT = ConfigDict(extra="forbid", strict=True)
 
@@ -56,6 +63,13 @@ class AttemptRequest(BaseModel):
     trainee_id: Annotated[int, Field(ge=1, le=2**62)]
     exercise: str = Field(min_length=1, max_length=100, description="see /api/exercises")
     guided: bool = Field(description="virtual fixtures on (true) or off (false, still scored)")
+    step: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=100,
+        description=f"a step of the {PLAN!r} training plan (its overrides apply; its exercise "
+        "must be `exercise`); see GET /api/plan",
+    )
 
 
 class AttemptOut(BaseModel):
@@ -69,14 +83,43 @@ class AttemptOut(BaseModel):
     outcome: str = Field(description="running | finished | interrupted | aborted")
     score: dict[str, Any] | None = Field(description="total 0-100, terms and motion metrics")
     parameters: dict[str, Any]
+    view_url: str | None = Field(
+        default=None, description="while it runs: the trainee's own 3-D view of this attempt"
+    )
+
+
+class LiveAttemptOut(BaseModel):
+    attempt_id: int
+    trainee_id: int
+    exercise: str
+    guided: bool
+    running_score: float | None = Field(description="0-100 so far; null until scorable")
+    view_url: str | None
+    time: float = Field(description="the attempt's simulated time, s (its samples' clock)")
+    station_pid: int | None = Field(description="the process that runs it")
+
+
+class PlanStepOut(BaseModel):
+    name: str
+    exercise: str
+    pass_mark: float
+    description: str
+    overrides: list[str]
+
+
+class PlanOut(BaseModel):
+    name: str
+    description: str
+    steps: list[PlanStepOut]
 
 
 def _trainee(trainee: Trainee) -> TraineeOut:
     return TraineeOut(id=trainee.id, name=trainee.name, created=trainee.created)
 
 
-def _attempt(attempt: Attempt) -> AttemptOut:
+def _attempt(attempt: Attempt, view_url: str | None = None) -> AttemptOut:
     return AttemptOut(
+        view_url=view_url,
         id=attempt.id,
         trainee_id=attempt.trainee_id,
         exercise=attempt.exercise,
@@ -95,6 +138,10 @@ def _total(attempt: Attempt) -> str:
 
 
 _PAGE_404: dict[int | str, dict[str, Any]] = {404: {"description": "no such record (a page)"}}
+_REPORT_PAGE: dict[int | str, dict[str, Any]] = {
+    **_PAGE_404,
+    409: {"description": "too few samples for a report (a page)"},
+}
 
 
 def _page(title: str, body: str) -> str:
@@ -118,9 +165,18 @@ def _finite(values: Any) -> Any:
     return [None if isinstance(v, float) and math.isnan(v) else v for v in values.tolist()]
 
 
-def training_router(runner: SimulationRunner, store: TrainingStore) -> APIRouter:
-    """Routes over the running simulation and the open training store."""
+def _conflict(exc: Exception) -> HTTPException:
+    return HTTPException(status_code=409, detail=str(exc))
+
+
+def _unavailable(exc: Exception) -> HTTPException:
+    return HTTPException(status_code=503, detail=str(exc))
+
+
+def training_router(attempts: AttemptHost, store: TrainingStore) -> APIRouter:
+    """Routes over where attempts run and the open training store."""
     router = APIRouter()
+    plan = load_plan(PLAN)
 
     @router.post("/api/trainees", status_code=201, responses=COMMAND_RESPONSES)
     def add_trainee(body: TraineeRequest) -> TraineeOut:
@@ -133,11 +189,33 @@ def training_router(runner: SimulationRunner, store: TrainingStore) -> APIRouter
     def trainees() -> list[TraineeOut]:
         return [_trainee(t) for t in store.trainees()]
 
+    @router.get("/api/plan")
+    def training_plan() -> PlanOut:
+        """The training plan's steps, in order (guidance fading), each with its pass mark."""
+        return PlanOut(
+            name=plan.name,
+            description=plan.description,
+            steps=[
+                PlanStepOut(
+                    name=step.name,
+                    exercise=step.exercise,
+                    pass_mark=step.pass_mark,
+                    description=step.description,
+                    overrides=list(step.overrides),
+                )
+                for step in plan.steps
+            ],
+        )
+
     @router.post(
         "/api/attempts", status_code=201, responses=error_responses(404, 409, 413, 415, 503)
     )
     def start_attempt(body: AttemptRequest) -> AttemptOut:
-        """Start an attempt: a fresh session of the exercise, recorded from now on."""
+        """Start an attempt: a fresh session of the exercise, recorded from now on.
+
+        It runs in a simulation of its own (``view_url``) until finished; a trainee has one
+        attempt running at a time (409).
+        """
         try:
             store.trainee(body.trainee_id)
         except UnknownTraineeError as exc:
@@ -146,17 +224,32 @@ def training_router(runner: SimulationRunner, store: TrainingStore) -> APIRouter
             raise unprocessable(
                 "exercise", f"unknown exercise {body.exercise!r}; known: {list_exercises()}"
             )
-        running = runner.recorder
-        if isinstance(running, AttemptRecording):
-            raise HTTPException(
-                status_code=409,
-                detail=f"attempt {running.attempt.id} is running in this simulation: finish it "
-                "first",
+        overrides: tuple[str, ...] = ()
+        plan_step = None
+        if body.step is not None:
+            try:
+                step = plan.step(body.step)
+            except UnknownNameError as exc:
+                raise unprocessable("step", str(exc)) from None
+            if step.exercise != body.exercise:
+                raise unprocessable(
+                    "step",
+                    f"step {step.name!r} is an attempt at {step.exercise!r}, not {body.exercise!r}",
+                )
+            overrides, plan_step = step.overrides, (plan.name, step.name)
+        try:
+            attempt_id, view_url = attempts.start(
+                body.trainee_id,
+                body.exercise,
+                guided=body.guided,
+                overrides=overrides,
+                plan_step=plan_step,
             )
-        session = runner.new_session(body.exercise)  # built off the simulation thread
-        recording = AttemptRecording(store, session, trainee_id=body.trainee_id, guided=body.guided)
-        runner.run_session(session, recording)
-        return _attempt(recording.attempt)
+        except AttemptConflictError as exc:
+            raise _conflict(exc) from None
+        except StationError as exc:
+            raise _unavailable(exc) from None
+        return _attempt(store.attempt(attempt_id), view_url)
 
     @router.post(
         "/api/attempts/{attempt_id}/finish", responses=error_responses(404, 409, 413, 415, 503)
@@ -164,24 +257,63 @@ def training_router(runner: SimulationRunner, store: TrainingStore) -> APIRouter
     def finish_attempt(attempt_id: RecordId) -> AttemptOut:
         """Stop recording, score the attempt from its samples and mark it finished."""
         try:
-            attempt = store.attempt(attempt_id)
+            return _attempt(attempts.finish(attempt_id))
         except UnknownAttemptError as exc:
             raise _not_found(exc) from None
-        recording = runner.recorder
-        if (
-            not isinstance(recording, AttemptRecording)
-            or recording.attempt.id != attempt_id
-            or not runner.detach_recorder(recording)
-        ):
-            ended = f"already {attempt.outcome}" if attempt.outcome != "running" else "elsewhere"
-            raise HTTPException(
-                status_code=409,
-                detail=f"attempt {attempt_id} is not running in this simulation ({ended})",
+        except (AttemptConflictError, AttemptEndedError) as exc:
+            raise _conflict(exc) from None
+        except StationError as exc:
+            raise _unavailable(exc) from None
+
+    @router.get("/api/live")
+    def live_attempts() -> list[LiveAttemptOut]:
+        """The attempts running now, with their running scores."""
+        return [
+            LiveAttemptOut(
+                attempt_id=a.attempt_id,
+                trainee_id=a.trainee_id,
+                exercise=a.exercise,
+                guided=a.guided,
+                running_score=a.running_score,
+                view_url=a.view_url,
+                time=a.time,
+                station_pid=a.pid,
             )
+            for a in attempts.live()
+        ]
+
+    @router.get(
+        "/attempts/{attempt_id}/watch",
+        response_class=RedirectResponse,
+        status_code=303,
+        responses={**_PAGE_404, 409: {"description": "the attempt is not running (a page)"}},
+    )
+    def watch_attempt(attempt_id: RecordId) -> Any:
+        """Watch a running attempt, read-only: its probe, fixtures, image and running score."""
         try:
-            return _attempt(recording.finish())
-        except AttemptEndedError as exc:
-            raise HTTPException(status_code=409, detail=str(exc)) from None
+            url = attempts.watch_url(attempt_id)
+        except UnknownAttemptError as exc:
+            return _page_not_found(exc)
+        except (AttemptConflictError, StationError) as exc:
+            message = html.escape(str(exc))
+            body = f"<h1>Nothing to watch</h1><p>{message}</p>"
+            return HTMLResponse(_page("not running", body), status_code=409)
+        return RedirectResponse(url, status_code=303)
+
+    @router.get("/api/trainees/{trainee_id}/attempts", responses=error_responses(404))
+    def trainee_attempts(trainee_id: RecordId) -> list[AttemptOut]:
+        """A trainee's attempts, oldest first."""
+        try:
+            store.trainee(trainee_id)
+        except UnknownTraineeError as exc:
+            raise _not_found(exc) from None
+        return [_attempt(a) for a in store.attempts(trainee_id)]
+
+    @router.get("/training", response_class=FileResponse, include_in_schema=False)
+    @router.get("/training/{trainee_id}", response_class=FileResponse, include_in_schema=False)
+    def training_desk() -> FileResponse:
+        """The trainee's desk: enter a name, start attempts, see them scored."""
+        return FileResponse(_TRAINING_PAGE, media_type="text/html")
 
     @router.get("/api/attempts/{attempt_id}", responses=error_responses(404))
     def attempt(attempt_id: RecordId) -> AttemptOut:
@@ -209,13 +341,16 @@ def training_router(runner: SimulationRunner, store: TrainingStore) -> APIRouter
             "fixture_errors": {k: _finite(v) for k, v in s.fixture_errors.items()},
         }
 
-    @router.get("/attempts/{attempt_id}", response_class=HTMLResponse, responses=_PAGE_404)
+    @router.get("/attempts/{attempt_id}", response_class=HTMLResponse, responses=_REPORT_PAGE)
     def attempt_page(attempt_id: RecordId) -> HTMLResponse:
         """An attempt's report: score breakdown, error, force and path plots, B-mode frames."""
         try:
             return HTMLResponse(report_html(report_data(store, attempt_id)))
         except UnknownAttemptError as exc:
             return _page_not_found(exc)
+        except ReportError as exc:  # e.g. finished right after it started: nothing to draw
+            body = f"<h1>No report</h1><p>{html.escape(str(exc))}</p>"
+            return HTMLResponse(_page("no report", body), status_code=409)
 
     @router.get("/api/trainees/{trainee_id}/compare", responses=error_responses(404))
     def compare_attempts(
@@ -257,36 +392,5 @@ def training_router(runner: SimulationRunner, store: TrainingStore) -> APIRouter
         except UnknownTraineeError as exc:
             return _page_not_found(exc)
         return HTMLResponse(_page("comparison", comparison_html(comparison)))
-
-    @router.get("/trainees/{trainee_id}", response_class=HTMLResponse, responses=_PAGE_404)
-    def trainee_page(trainee_id: RecordId) -> HTMLResponse:
-        """A trainee's attempts, each linked to its report."""
-        try:
-            trainee = store.trainee(trainee_id)
-        except UnknownTraineeError as exc:
-            return _page_not_found(exc)
-        mine = store.attempts(trainee.id)
-        rows = "".join(
-            f'<tr><td><a href="/attempts/{a.id}">{a.id}</a></td>'
-            f"<td>{html.escape(a.exercise)}</td><td>{'guided' if a.guided else 'unguided'}</td>"
-            f"<td>{html.escape(a.outcome)}</td><td>{_total(a)}</td></tr>"
-            for a in mine
-        )
-        name = html.escape(trainee.name)
-        both = sorted(
-            {a.exercise for a in mine if a.guided} & {a.exercise for a in mine if not a.guided}
-        )
-        links = "".join(
-            f'<li><a href="/trainees/{trainee.id}/compare/{quote(e)}">{html.escape(e)}: '
-            "guided against unguided</a></li>"
-            for e in both
-        )
-        return HTMLResponse(
-            _page(
-                name,
-                f"<h1>{name}</h1><table><tr><th>attempt</th><th>exercise</th><th>mode</th>"
-                f"<th>outcome</th><th>score</th></tr>{rows}</table><ul>{links}</ul>",
-            )
-        )
 
     return router

@@ -1,4 +1,5 @@
-"""`scanguide serve`: one process, three parts: the simulation thread, viser, FastAPI.
+"""`scanguide serve`: the shared demo (the simulation thread, viser, FastAPI) and the training
+stations (a process per running attempt, `server.stations`).
 
 Browser access to both is checked by one `AccessPolicy` (server/security.py).
 
@@ -30,6 +31,7 @@ from .api import create_app
 from .imaging import ImagingService
 from .limits import uvicorn_config
 from .security import AccessPolicy
+from .stations import StationPool
 
 VIEW = "3-D view"
 API = "API"
@@ -122,6 +124,16 @@ def serve(
 
                 store = TrainingStore(db or default_db_path())  # a bad file fails here
                 parts.callback(store.close)
+                # Each training attempt in a station process of its own (its own simulation
+                # and 3-D view); the server's own simulation stays the shared demo.
+                stations = StationPool(
+                    store,
+                    host=host,
+                    server_ports=(port, api_port),
+                    allow_origins=allow_origins,
+                    token=access.token,
+                )
+                parts.callback(stations.close)
                 runner = SimulationRunner(exercise)
                 runner.start()
                 parts.callback(runner.stop)
@@ -140,6 +152,7 @@ def serve(
                     access=access,
                     viser_alive=lambda: viser_app.alive,
                     store=store,
+                    attempts=stations,
                 )
                 config = uvicorn_config(api, host=host, port=api_port)
                 view_url = access.url_with_token(viser_app.url)

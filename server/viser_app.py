@@ -26,10 +26,12 @@ import logging
 import queue
 import threading
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import Any, Literal
 
 import viser
 
+from app.errors import ScanguideError
 from app.exercise import load_exercise
 from app.model import load_model
 from app.runtime import (
@@ -50,6 +52,7 @@ from .viser_scene import (
     DragPhase,
     DragSample,
     HandleGizmo,
+    HandleMarker,
     RobotView,
     apply_default_camera,
     default_camera,
@@ -58,10 +61,24 @@ from .viser_scene import (
 
 log = logging.getLogger(__name__)
 
-__all__ = ["ViserApp", "default_camera"]
+__all__ = ["ReadOnlyViewError", "ViewMode", "ViserApp", "default_camera"]
+
+#: What a view may do. "operate": everything (the shared demo). "train": one attempt at one
+#: exercise, so the exercise and reset are locked (they would end the recorded run). "watch":
+#: nothing; an instructor sees the hand as a marker, not a gizmo, and every widget is disabled.
+ViewMode = Literal["operate", "train", "watch"]
+_LOCKED: dict[str, frozenset[str]] = {
+    "operate": frozenset(),
+    "train": frozenset({"exercise", "reset"}),
+    "watch": frozenset({"all"}),
+}
 
 _SLOW_PERIOD = 0.1  # [s]: readouts, plot and widget sync at 10 Hz.
 _RENEW_PERIOD = HANDLE_HOLD_TIMEOUT / 4  # [s]: a drag in progress renews its hold this often.
+
+
+class ReadOnlyViewError(ScanguideError):
+    """A command this view's mode does not allow (the message names the command and mode)."""
 
 
 class ViserApp:
@@ -78,6 +95,9 @@ class ViserApp:
         access: Who may load the page and open its WebSocket (`server.security`); by default
             this server's own origin on ``host``, with a token when ``host`` is not loopback.
             The bound port is added to it.
+        mode: What this view may do (:data:`ViewMode`).
+        notes: Markdown shown at the top of the panel, refreshed at 10 Hz by the render
+            thread (e.g. an attempt's running score); None: no notes.
     """
 
     def __init__(
@@ -89,12 +109,18 @@ class ViserApp:
         render_hz: float = 30.0,
         imaging: ImagingService | None = None,
         access: AccessPolicy | None = None,
+        mode: ViewMode = "operate",
+        notes: Callable[[], str] | None = None,
     ) -> None:
+        if mode not in _LOCKED:
+            raise ValueError(f"mode must be one of {sorted(_LOCKED)}, got {mode!r}")
         if not 1.0 <= render_hz <= 240.0:
             raise ValueError(f"render_hz must be in [1, 240] Hz, got {render_hz!r}")
         self.runner = runner
         self.imaging = imaging
         self.render_hz = render_hz
+        self.mode = mode
+        self._notes = notes
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self._samples: queue.SimpleQueue[DragSample] = queue.SimpleQueue()
@@ -113,13 +139,22 @@ class ViserApp:
             self.server.on_client_disconnect(self._on_disconnect)
             # The geometry: the model (not data) of the exercise's scene, in this thread.
             self.robot = RobotView(self.server, load_model(load_exercise(snapshot.exercise).scene))
-            self.gizmo = HandleGizmo(self.server, on_sample=self._samples.put)
+            self.gizmo: HandleGizmo | HandleMarker = (
+                HandleMarker(self.server)
+                if mode == "watch"
+                else HandleGizmo(self.server, on_sample=self._samples.put)
+            )
             self.gizmo.show(snapshot.handle_position, snapshot.handle_wxyz)
             self.fixtures = FixtureLayer(self.server, site_pose=self.robot.site_pose)
             self.robot.update(snapshot)
             self.fixtures.sync(snapshot)  # Nodes exist before the first render tick.
+            self.notes = None if notes is None else self.server.gui.add_markdown(notes(), order=-1)
             self.panel = ControlPanel(
-                self.server, commands=self, snapshot=snapshot, rate_hz=render_hz
+                self.server,
+                commands=self,
+                snapshot=snapshot,
+                rate_hz=render_hz,
+                locked=_LOCKED[mode],
             )
             self.probe = ProbeView(self.server, imaging=imaging, snapshot=snapshot, order=4.5)
         except BaseException:
@@ -163,29 +198,40 @@ class ViserApp:
 
     # ----- commands (any thread; each raises the runner's error on bad input) -----------------
 
+    def _allow(self, command: str) -> None:
+        locked = _LOCKED[self.mode]
+        if "all" in locked or command in locked:
+            raise ReadOnlyViewError(f"{command!r} is not allowed in a {self.mode!r} view")
+
     def toggle_fixture(self, name: str, enabled: bool) -> None:
         """Enable or disable a fixture."""
+        self._allow("fixtures")
         self.runner.patch_fixture(name, enabled=bool(enabled))
 
     def set_fixture_param(self, name: str, key: str, value: float) -> None:
         """Set one fixture parameter in SI units (``eps`` in [m] or [rad], ``n`` an integer)."""
+        self._allow("fixtures")
         self.runner.patch_fixture(name, params={key: int(value) if key == "n" else float(value)})
 
     def set_controller(self, **values: Any) -> None:
         """Live controller parameters (gain [1/s], speeds [m/s], [rad/s], ``weights`` [6])."""
+        self._allow("controller")
         self.runner.set_controller(**values)
 
     def load_exercise(self, name: str) -> None:
         """Switch exercise (no-op if it is loaded: use `reset`); the render thread rebuilds."""
+        self._allow("exercise")
         if name != self.runner.latest.exercise:
             self.runner.load_exercise(name)
 
     def reset(self) -> None:
         """Reload the current exercise from its file."""
+        self._allow("reset")
         self.runner.reset()
 
     def toggle_pause(self) -> bool:
         """Pause or resume the simulation; returns the new paused state."""
+        self._allow("pause")
         paused = not self.runner.latest.paused
         self.runner.pause(paused)
         return paused
@@ -193,6 +239,7 @@ class ViserApp:
     def snap_handle(self) -> None:
         """Put the handle back on the probe tip (the panel's button: a person, who may take
         the handle from a script)."""
+        self._allow("snap")
         self.runner.snap_handle(f"{BROWSER_HOLDER_PREFIX}panel", take_over=True)
 
     def drag(
@@ -212,6 +259,8 @@ class ViserApp:
             False if another holder has the handle (the drag is ignored; the render thread
             puts the gizmo back at the real handle pose), else True.
         """
+        if self.mode == "watch":
+            return False  # (a marker sends no drags; this guards the method itself)
         holder = f"{BROWSER_HOLDER_PREFIX}{client_id}"
         if phase == "end":
             with self._lock:
@@ -326,3 +375,7 @@ class ViserApp:
         self.probe.update(snapshot, slow=slow)
         if slow:
             self.panel.sync(snapshot)
+            if self.notes is not None and self._notes is not None:
+                text = self._notes()
+                if self.notes.content != text:
+                    self.notes.content = text

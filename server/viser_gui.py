@@ -110,12 +110,21 @@ class ControlPanel:
         commands: Where widget changes go.
         snapshot: The state to build from.
         rate_hz: Render rate, for the plot's history length, [Hz].
+        locked: Widgets shown but disabled: "exercise" and "reset" (an attempt is one run of
+            one exercise), or "all" (a watcher's read-only view). The commands refuse them too.
     """
 
     def __init__(
-        self, server: viser.ViserServer, *, commands: Commands, snapshot: Snapshot, rate_hz: float
+        self,
+        server: viser.ViserServer,
+        *,
+        commands: Commands,
+        snapshot: Snapshot,
+        rate_hz: float,
+        locked: frozenset[str] = frozenset(),
     ) -> None:
         self._server, self._commands = server, commands
+        self._locked_all = "all" in locked
         self.last_error: str | None = None
         self._touched: dict[int, float] = {}  # id(widget) -> time.monotonic() of browser input
         gui = server.gui
@@ -150,6 +159,21 @@ class ControlPanel:
                 self._on(slider, self._set_weights)
         self.structure: tuple[Any, ...] = ()
         self.rebuild_fixtures(snapshot)
+        if self._locked_all:
+            self._disable(self.pause_button, self.snap_button, *self._sliders(self.controller))
+        if self._locked_all or "exercise" in locked:
+            self._disable(self.exercise)
+        if self._locked_all or "reset" in locked:
+            self._disable(self.reset_button)
+
+    @staticmethod
+    def _disable(*widgets: Any) -> None:
+        for widget in widgets:
+            widget.disabled = True
+
+    @staticmethod
+    def _sliders(table: dict[Any, tuple[viser.GuiSliderHandle[Any], float]]) -> list[Any]:
+        return [slider for slider, _ in table.values()]
 
     # ----- callbacks (thread pool) ---------------------------------------------------------
 
@@ -202,6 +226,8 @@ class ControlPanel:
                 self.checkboxes[f.name] = box
                 self._on(box, self._toggler(f.name, box))
                 self._add_param_sliders(f)
+        if self._locked_all:
+            self._disable(*self.checkboxes.values(), *self._sliders(self.sliders))
         self.plot.rebuild(snapshot)
         self.structure = fixture_structure(snapshot)
 

@@ -249,3 +249,27 @@ class HandleGizmo:
             self.handle.wxyz = q
             moved = True
         return moved
+
+
+class HandleMarker:
+    """The operator's hand as watchers see it: a small frame at the handle pose, not draggable.
+
+    Same `show` as :class:`HandleGizmo`, so the render thread draws either.
+    """
+
+    def __init__(self, server: viser.ViserServer, *, scale: float = 0.04) -> None:
+        self.handle = server.scene.add_frame(
+            HANDLE_NODE, axes_length=scale, axes_radius=scale / 20.0
+        )
+
+    def show(
+        self, position: tuple[float, float, float], wxyz: tuple[float, float, float, float]
+    ) -> bool:
+        """Move the marker to a pose if it differs; returns True if moved."""
+        p = np.asarray(position, dtype=float)
+        q = np.asarray(wxyz, dtype=float)
+        moved = bool(np.max(np.abs(np.asarray(self.handle.position) - p)) > _POSE_EPS)
+        moved |= bool(np.max(np.abs(np.asarray(self.handle.wxyz) - q)) > _POSE_EPS)
+        if moved:
+            self.handle.position, self.handle.wxyz = p, q
+        return moved

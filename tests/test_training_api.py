@@ -106,8 +106,7 @@ def test_bad_input_is_a_4xx_and_changes_nothing(
     assert runner.recorder is None
 
 
-def test_kill_9_of_a_real_server_mid_attempt_loses_at_most_a_second(tmp_path: Path) -> None:
-    db = tmp_path / "records.db"
+def _serve(db: Path) -> tuple[subprocess.Popen[bytes], httpx.Client]:
     view_port, api_port = free_port(), free_port()
     while api_port == view_port:
         api_port = free_port()
@@ -119,37 +118,77 @@ def test_kill_9_of_a_real_server_mid_attempt_loses_at_most_a_second(tmp_path: Pa
         stderr=subprocess.DEVNULL,
         env=env,
     )
+    api = httpx.Client(base_url=f"http://127.0.0.1:{api_port}", headers=HEADERS, timeout=30)
+    deadline = time.monotonic() + 60
+    while True:
+        assert proc.poll() is None and time.monotonic() < deadline, "serve did not start"
+        try:
+            if api.get("/api/state").status_code == 200:
+                return proc, api
+        except httpx.TransportError:
+            time.sleep(0.2)
+
+
+def _alive(pid: int) -> bool:
     try:
-        api = httpx.Client(base_url=f"http://127.0.0.1:{api_port}", headers=HEADERS, timeout=10)
-        deadline = time.monotonic() + 60
-        while True:
-            assert proc.poll() is None and time.monotonic() < deadline, "serve did not start"
-            try:
-                if api.get("/api/state").status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.2)
-        ana = api.post("/api/trainees", json={"name": "Ana"}).json()["id"]
-        body = {"trainee_id": ana, "exercise": "stratus_line", "guided": True}
-        attempt = api.post("/api/attempts", json=body).json()["id"]
-        time.sleep(3.0)
-        sim_time = api.get("/api/state").json()["time"]  # the attempt's clock: a new session
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(10)
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat[stat.rfind(")") + 2] not in "ZX"
+
+
+def _running_attempt(api: httpx.Client, seconds: float) -> tuple[int, dict[str, object]]:
+    """Start an attempt in a station; after ``seconds`` of it, its live record."""
+    ana = api.post("/api/trainees", json={"name": "Ana"}).json()["id"]
+    body = {"trainee_id": ana, "exercise": "stratus_line", "guided": True}
+    started = api.post("/api/attempts", json=body)
+    assert started.status_code == 201, started.text
+    attempt = int(started.json()["id"])
+    time.sleep(seconds)
+    live = {a["attempt_id"]: a for a in api.get("/api/live").json()}
+    return attempt, live[attempt]
+
+
+@pytest.mark.parametrize("victim", ["server", "station"])
+def test_kill_9_mid_attempt_loses_at_most_a_second(tmp_path: Path, victim: str) -> None:
+    """kill -9 of `scanguide serve`, or of the station process recording the attempt: the
+    file stays sound, the attempt is marked interrupted, ≤ 1 s of samples is lost, and no
+    station outlives its server."""
+    db = tmp_path / "records.db"
+    proc, api = _serve(db)
+    station = 0
+    try:
+        attempt, live = _running_attempt(api, 3.0)
+        station = int(live["station_pid"])  # type: ignore[call-overload]
+        sim_time = float(live["time"])  # type: ignore[arg-type]
+        assert station != proc.pid and _alive(station)
+        os.kill(proc.pid if victim == "server" else station, signal.SIGKILL)
+        if victim == "station":  # the server notices and marks it
+            deadline = time.monotonic() + 10
+            while api.get(f"/api/attempts/{attempt}").json()["outcome"] == "running":
+                assert time.monotonic() < deadline, "the dead station's attempt stays running"
+                time.sleep(0.1)
+            finish = api.post(f"/api/attempts/{attempt}/finish")
+            assert finish.status_code == 409, finish.text  # interrupted: nothing to finish
     finally:
+        api.close()
         if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
+            proc.send_signal(signal.SIGINT)
+            proc.wait(20)
+    deadline = time.monotonic() + 15
+    while station and _alive(station):  # a killed server's station sees its pipe close
+        assert time.monotonic() < deadline, "the station outlived its server"
+        time.sleep(0.1)
     with sqlite3.connect(db) as raw:
         assert raw.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-    with TrainingStore(db) as store:  # opening it marks the dead server's attempt
+    with TrainingStore(db) as store:
         record = store.attempt(attempt)
         assert record.outcome == "interrupted"
         samples = store.samples(attempt)
         assert sim_time > 2.0
         lost = sim_time - float(samples.t[-1])
         assert lost <= 1.0, (sim_time, float(samples.t[-1]))
-        print(f"kill -9 mid-attempt: {samples.t.size} samples kept, {lost:.3f} s lost")
+        print(f"kill -9 of the {victim}: {samples.t.size} samples kept, {lost:.3f} s lost")
 
 
 def test_a_failing_recorder_is_dropped_and_the_loop_goes_on() -> None:

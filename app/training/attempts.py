@@ -9,6 +9,7 @@ An unguided attempt has every fixture off: they still define the plan it is scor
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -20,6 +21,9 @@ from .report import ReportData, Term, bmode_frames
 from .sample_writer import SampleRow, SampleWriter
 from .scoring import AttemptTrace, Score, exercise_plan, score_attempt
 from .store import Attempt, TrainingStore, exercise_parameters
+from .trace import ScoringError
+
+log = logging.getLogger(__name__)
 
 #: Samples per second kept of an attempt [Hz].
 SAMPLE_RATE = 100.0
@@ -59,6 +63,8 @@ class AttemptRecording:
         trainee_id: Who makes the attempt.
         guided: Whether the virtual fixtures are on.
         overrides: The ``key=value`` overrides the session was loaded with (kept with it).
+        plan_step: ``(plan, step)`` names when the attempt is a step of a training plan
+            (`app.training.curriculum`); kept as the parameters ``plan`` and ``step``.
     """
 
     def __init__(
@@ -69,6 +75,7 @@ class AttemptRecording:
         trainee_id: int,
         guided: bool = True,
         overrides: Sequence[str] = (),
+        plan_step: tuple[str, str] | None = None,
     ) -> None:
         if not guided:
             for fixture in session.fixtures:
@@ -76,6 +83,8 @@ class AttemptRecording:
         self.store = store
         self.session = session
         parameters = exercise_parameters(session.exercise, overrides)
+        if plan_step is not None:
+            parameters["plan"], parameters["step"] = plan_step
         self.attempt = store.start_attempt(
             trainee_id,
             session.exercise.name,
@@ -85,7 +94,7 @@ class AttemptRecording:
         )
         self._every = max(1, round(1.0 / (SAMPLE_RATE * session.sim.control_dt)))
         self._steps = 0
-        self._t0 = session.sim.time
+        self.t0 = session.sim.time  # [s]: the samples' t counts from here
         self._writer = SampleWriter(store, self.attempt.id)
 
     def after_step(self) -> None:
@@ -93,22 +102,32 @@ class AttemptRecording:
         self._steps += 1
         if self._steps % self._every == 0:
             state = self.session.state_view()
-            self._writer.put(SampleRow.from_state(state, t=state.time - self._t0))
+            self._writer.put(SampleRow.from_state(state, t=state.time - self.t0))
 
     def event(self, kind: str, detail: Mapping[str, Any] | None = None) -> None:
         """Record an event (a fixture toggled, a parameter changed, …) at the current time."""
-        self._writer.put_event(self.session.sim.time - self._t0, kind, detail)
+        self._writer.put_event(self.session.sim.time - self.t0, kind, detail)
 
     def finish(self) -> Attempt:
-        """Flush every sample, score the attempt from them and mark it finished."""
+        """Flush every sample, score the attempt from them and mark it finished (with no
+        score if it is too short to score: a finish right after the start)."""
         self._writer.close()
-        score = score_stored_attempt(self.store, self.attempt.id, self.session.exercise)
+        try:
+            score = score_stored_attempt(self.store, self.attempt.id, self.session.exercise)
+        except ScoringError as exc:
+            log.info("attempt %d finished unscored: %s", self.attempt.id, exc)
+            return self.store.finish_attempt(self.attempt.id, score=None)
         return self.store.finish_attempt(self.attempt.id, score=score.as_dict())
 
     def abort(self) -> Attempt:
         """Flush every sample and mark the attempt aborted (e.g. Ctrl-C)."""
         self._writer.close()
         return self.store.abort_attempt(self.attempt.id)
+
+    def interrupt(self) -> Attempt:
+        """Flush every sample and mark the attempt interrupted (its server went away)."""
+        self._writer.close()
+        return self.store.interrupt_attempt(self.attempt.id)
 
 
 def report_data(store: TrainingStore, attempt_id: int, *, frames: int = 4) -> ReportData:

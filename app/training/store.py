@@ -576,6 +576,22 @@ class TrainingStore:
         """End a running attempt as "aborted" (the trainee gave up); errors as finish."""
         return self._end(attempt_id, "aborted", None)
 
+    def interrupt_attempt(self, attempt_id: int) -> Attempt:
+        """End a running attempt as "interrupted" (its server went away), ended at its last
+        sample; an attempt that has ended already is left as it is."""
+        key = _record_id(attempt_id, "attempt id")
+        with self._errors():
+            self._interrupt([(key,)])
+            self._mine.discard(key)
+            with _LIVE_LOCK:
+                _LIVE_ATTEMPTS.discard((self._key, key))
+            return self.attempt(key)
+
+    def reap_orphans(self) -> None:
+        """Mark running attempts whose recording process has died as interrupted."""
+        with self._errors():
+            self._interrupt_orphans()
+
     def _end(self, attempt_id: int, outcome: Outcome, score: Mapping[str, Any] | None) -> Attempt:
         key = _record_id(attempt_id, "attempt id")
         if score is not None and not isinstance(score, Mapping):

@@ -58,6 +58,8 @@ class AttemptTrace:
             if n is not None and len(array) != n:
                 raise ScoringError(f"{name}: {len(array)} samples, but t has {n}")
             n = len(array)
+            if n == 0:
+                raise ScoringError(f"{name}: no samples")
             bad = np.flatnonzero(~np.isfinite(array.reshape(len(array), -1)).all(axis=1))
             if bad.size:
                 raise ScoringError(f"{name}[{bad[0]}]: not finite")
