@@ -37,6 +37,7 @@ from .http_errors import (
 )
 from .imaging import IMAGE_RESPONSES, ImagingService, image_response
 from .limits import MAX_BODY_BYTES, BodyLimitMiddleware
+from .replays import ReplayPool
 from .schemas import ControllerPatch, ExerciseRequest, FixturePatch, HandleRequest, PauseRequest
 from .security import AccessMiddleware, AccessPolicy, session_id
 from .stations import AttemptHost, SharedRunnerHost
@@ -151,6 +152,7 @@ def create_app(
     viser_alive: Callable[[], bool] | None = None,
     store: TrainingStore | None = None,
     attempts: AttemptHost | None = None,
+    replays: ReplayPool | None = None,
 ) -> FastAPI:
     """The FastAPI application over a running SimulationRunner (and its imaging service).
 
@@ -160,6 +162,7 @@ def create_app(
         viser_alive: Whether the 3-D view's server runs, for ``/api/health`` (None: no view).
         store: The training records (None: no trainees or attempts in this server).
         attempts: Where attempts run (`server.stations`; None: in ``runner``, one at a time).
+        replays: Where recorded attempts replay (`server.replays`; None: made on first use).
     """
     api = FastAPI(
         title="scanguide",
@@ -296,7 +299,7 @@ def create_app(
 
     if store is not None:
         host = attempts or SharedRunnerHost(runner, store, view_url=viser_url)
-        api.include_router(training_router(host, store))
+        api.include_router(training_router(host, store, replays))
         api.include_router(training_pages_router(store, live_attempts=live_attempts(host)))
 
     @api.get("/", response_class=HTMLResponse)

@@ -34,6 +34,7 @@ from app.training.report import ReportError, report_html
 from app.training.store import Attempt, Trainee, TrainingStore
 
 from .http_errors import COMMAND_RESPONSES, error_responses, unprocessable
+from .replays import ReplayError, ReplayPool
 from .stations import AttemptConflictError, AttemptHost, StationError
 
 #: The training plan whose steps `POST /api/attempts` accepts (scenes/plans/).
@@ -173,8 +174,12 @@ def _unavailable(exc: Exception) -> HTTPException:
     return HTTPException(status_code=503, detail=str(exc))
 
 
-def training_router(attempts: AttemptHost, store: TrainingStore) -> APIRouter:
-    """Routes over where attempts run and the open training store."""
+def training_router(
+    attempts: AttemptHost, store: TrainingStore, replays: ReplayPool | None = None
+) -> APIRouter:
+    """Routes over where attempts run, the open training store and the replays (None: made
+    on first use, on loopback)."""
+    replay_pool: list[ReplayPool] = [] if replays is None else [replays]
     router = APIRouter()
     plan = load_plan(PLAN)
 
@@ -308,6 +313,36 @@ def training_router(attempts: AttemptHost, store: TrainingStore) -> APIRouter:
         except UnknownTraineeError as exc:
             raise _not_found(exc) from None
         return [_attempt(a) for a in store.attempts(trainee_id)]
+
+    @router.get(
+        "/attempts/{attempt_id}/replay",
+        response_class=RedirectResponse,
+        status_code=303,
+        responses={
+            **_PAGE_404,
+            409: {"description": "too few samples to replay (a page)"},
+            503: {"description": "the replay could not start (a page)"},
+        },
+    )
+    def replay_attempt(attempt_id: RecordId) -> Any:
+        """Replay a recorded attempt in the 3-D view: play, pause, scrub, speed; the fixtures
+        in their state at each moment and the B-mode re-synthesised from the recorded poses.
+        It runs in a process of its own and never touches a live simulation."""
+        try:
+            count = len(store.samples(attempt_id))
+        except UnknownAttemptError as exc:
+            return _page_not_found(exc)
+        if count < 2:
+            body = f"<h1>Nothing to replay</h1><p>attempt {attempt_id} has {count} samples</p>"
+            return HTMLResponse(_page("nothing to replay", body), status_code=409)
+        if not replay_pool:
+            replay_pool.append(ReplayPool(store.path))
+        try:
+            url = replay_pool[0].url(attempt_id)
+        except ReplayError as exc:
+            body = f"<h1>No replay</h1><p>{html.escape(str(exc))}</p>"
+            return HTMLResponse(_page("no replay", body), status_code=503)
+        return RedirectResponse(url, status_code=303)
 
     @router.get("/training", response_class=FileResponse, include_in_schema=False)
     @router.get("/training/{trainee_id}", response_class=FileResponse, include_in_schema=False)

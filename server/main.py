@@ -30,6 +30,7 @@ from app.training.store import TrainingStore, default_db_path
 from .api import create_app
 from .imaging import ImagingService
 from .limits import uvicorn_config
+from .replays import ReplayPool
 from .security import AccessPolicy
 from .stations import StationPool
 
@@ -134,6 +135,14 @@ def serve(
                     token=access.token,
                 )
                 parts.callback(stations.close)
+                replays = ReplayPool(
+                    store.path,
+                    host=host,
+                    server_ports=(port, api_port),
+                    allow_origins=allow_origins,
+                    token=access.token,
+                )
+                parts.callback(replays.close)
                 runner = SimulationRunner(exercise)
                 runner.start()
                 parts.callback(runner.stop)
@@ -153,6 +162,7 @@ def serve(
                     viser_alive=lambda: viser_app.alive,
                     store=store,
                     attempts=stations,
+                    replays=replays,
                 )
                 config = uvicorn_config(api, host=host, port=api_port)
                 view_url = access.url_with_token(viser_app.url)

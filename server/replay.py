@@ -393,7 +393,13 @@ class ReplayViewer:
 
 
 def replay_main(
-    conn: Connection, db_path: str, attempt_id: int, host: str, allowed_origins: list[str]
+    conn: Connection,
+    db_path: str,
+    attempt_id: int,
+    host: str,
+    allowed_origins: list[str],
+    token: str | None = None,
+    server_ports: tuple[int, ...] = (),
 ) -> None:
     """A child process's entry point: host one replay until told to stop.
 
@@ -401,11 +407,14 @@ def replay_main(
     token in it when the host needs one) or ``("error", message)`` through ``conn``, then
     blocks until it receives ``"stop"`` or the connection hits EOF (the parent died), and
     stops the viewer. Launch it with the ``spawn`` start method.
+
+    ``token`` and ``server_ports`` are the parent server's (`server.security`): one token
+    per server, so the cookie a browser keeps for it opens the replay too.
     """
     # Ctrl-C reaches the whole process group; stopping the replay is the parent's job.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        access = AccessPolicy(host, allow_origins=allowed_origins)
+        access = AccessPolicy(host, ports=server_ports, allow_origins=allowed_origins, token=token)
         viewer = ReplayViewer(Path(db_path), attempt_id, host=host, port=0, access=access)
         viewer.start()
     except Exception as exc:

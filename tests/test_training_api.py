@@ -217,3 +217,59 @@ def test_a_failing_recorder_is_dropped_and_the_loop_goes_on() -> None:
         assert Broken.aborted
     finally:
         runner.stop()
+
+
+def test_plan_steps_live_attempts_and_a_replay(
+    client: tuple[TestClient, SimulationRunner, TrainingStore],
+) -> None:
+    c, runner, store = client
+    plan = c.get("/api/plan").json()
+    assert plan["name"] == "stratus" and plan["steps"][0]["name"] == "hard_fixtures"
+    ana = c.post("/api/trainees", json={"name": "Ana"}).json()["id"]
+    bad = [
+        ({"step": "nope", "exercise": "stratus_line"}, "unknown step 'nope'"),
+        ({"step": "contact_guided", "exercise": "stratus_line"}, "attempt at 'stratus_force'"),
+    ]
+    for extra, message in bad:
+        r = c.post("/api/attempts", json={"trainee_id": ana, "guided": True, **extra})
+        assert r.status_code == 422 and message in r.text, r.text
+    assert store.attempts() == []
+    body = {"trainee_id": ana, "exercise": "stratus_line", "guided": True, "step": "wider_line"}
+    r = c.post("/api/attempts", json=body)
+    assert r.status_code == 201, r.text
+    attempt = r.json()
+    assert attempt["parameters"]["step"] == "wider_line"
+    assert "fixtures.lateral_line.eps=0.001" in attempt["parameters"]["overrides"]
+    runner.wait_for(lambda s: s.fixture("lateral_line").params["eps"] == pytest.approx(0.001))
+    deadline = time.monotonic() + 10
+    while True:  # the running score appears once samples are stored
+        live = c.get("/api/live").json()
+        assert [a["attempt_id"] for a in live] == [attempt["id"]]
+        if live[0]["running_score"] is not None:
+            break
+        assert time.monotonic() < deadline, live
+        time.sleep(0.2)
+    assert 0 <= live[0]["running_score"] <= 100 and live[0]["time"] > 0
+    # One shared simulation has no read-only view: the watch page says so.
+    watch = c.get(f"/attempts/{attempt['id']}/watch", follow_redirects=False)
+    assert watch.status_code == 409 and "shared simulation" in watch.text
+    time.sleep(1.0)
+    assert c.post(f"/api/attempts/{attempt['id']}/finish").status_code == 200
+    mine = c.get(f"/api/trainees/{ana}/attempts").json()
+    assert [a["id"] for a in mine] == [attempt["id"]] and mine[0]["outcome"] == "finished"
+    assert c.get("/api/live").json() == []
+    # The replay: its own process and viewer, which serves the viser client.
+    r = c.get(f"/attempts/{attempt['id']}/replay", follow_redirects=False)
+    assert r.status_code == 303, r.text
+    url = r.headers["location"]
+    assert httpx.get(url, timeout=10).status_code == 200
+    again = c.get(f"/attempts/{attempt['id']}/replay", follow_redirects=False)
+    assert again.headers["location"] == url  # one replay per attempt, reused
+    assert c.get("/attempts/999/replay").status_code == 404
+    empty = store.start_attempt(ana, "free", guided=True, parameters={}, seed=1)
+    store.abort_attempt(empty.id)
+    r = c.get(f"/attempts/{empty.id}/replay")
+    assert r.status_code == 409 and "0 samples" in r.text
+    r = c.get(f"/attempts/{empty.id}")
+    assert r.status_code == 409  # no report of nothing
+    assert c.get(f"/api/trainees/{9}/attempts").status_code == 404

@@ -344,3 +344,63 @@ def test_force_arrow_length_colour_and_warning(idle_app: ViserApp) -> None:
     assert not probe.arrow.visible
     probe.update(dataclasses.replace(base, stratus=None), slow=True)
     assert not probe.stratus_folder.visible  # only for exercises with a STRATUS sweep
+
+
+def test_a_watch_view_shows_the_hand_but_refuses_every_command(runner: SimulationRunner) -> None:
+    from server.viser_app import ReadOnlyViewError
+    from server.viser_scene import HandleMarker
+
+    watch = ViserApp(runner, port=0, mode="watch", notes=lambda: "score so far: **42 / 100**")
+    try:
+        watch.start()
+        assert isinstance(watch.gizmo, HandleMarker)  # a frame, not transform controls
+        before = runner.latest
+        start = dict(position=before.handle_position, wxyz=before.handle_wxyz)
+        assert not watch.drag(client_id=7, phase="start", **start)  # type: ignore[arg-type]
+        commands: list[Callable[[], object]] = [
+            lambda: watch.toggle_fixture("lateral_line", False),
+            lambda: watch.set_fixture_param("lateral_line", "eps", 0.001),
+            lambda: watch.set_controller(gain=5.0),
+            lambda: watch.load_exercise("free"),
+            watch.reset,
+            watch.toggle_pause,
+            watch.snap_handle,
+        ]
+        for command in commands:
+            with pytest.raises(ReadOnlyViewError, match="'watch' view"):
+                command()
+        after = runner.latest
+        assert after.handle_holder is None and not after.paused
+        assert after.fixture("lateral_line").enabled and after.exercise == "stratus_line"
+        widgets = [watch.panel.exercise, watch.panel.reset_button, watch.panel.pause_button]
+        widgets += [watch.panel.snap_button, *watch.panel.checkboxes.values()]
+        widgets += [slider for slider, _ in watch.panel.sliders.values()]
+        widgets += [slider for slider, _ in watch.panel.controller.values()]
+        assert widgets and all(w.disabled for w in widgets)
+        assert watch.notes is not None
+        eventually(lambda: "42 / 100" in watch.notes.content)  # type: ignore[union-attr]
+    finally:
+        watch.stop()
+
+
+def test_a_training_view_locks_the_exercise_and_reset_only(runner: SimulationRunner) -> None:
+    from server.viser_app import ReadOnlyViewError
+
+    view = ViserApp(runner, port=0, mode="train")
+    try:
+        assert view.panel.exercise.disabled and view.panel.reset_button.disabled
+        assert not view.panel.pause_button.disabled
+        assert not any(box.disabled for box in view.panel.checkboxes.values())
+        for command in (lambda: view.load_exercise("free"), view.reset):
+            with pytest.raises(ReadOnlyViewError, match="'train' view"):
+                command()
+        view.toggle_fixture("lateral_line", False)  # the trainee may still change fixtures
+        runner.wait_for(lambda s: not s.fixture("lateral_line").enabled)
+        start = runner.latest
+        pose = dict(position=start.handle_position, wxyz=start.handle_wxyz)
+        assert view.drag(client_id=3, phase="start", **pose)  # type: ignore[arg-type]
+        runner.wait_for(lambda s: s.handle_holder == "viser-3")
+    finally:
+        view.stop()
+    with pytest.raises(ValueError, match="mode must be one of"):
+        ViserApp(runner, port=0, mode="drive")  # type: ignore[arg-type]
