@@ -253,4 +253,12 @@ def run_server_benchmarks(*, quick: bool = False) -> dict[str, Any]:
     )
     result["heavy_requests"] = bench_heavy_requests(repeats=2 if quick else 10)
     result["browser_realtime"] = bench_realtime_with_browser(seconds=3.0 if quick else 20.0)
+    from .bench_stations import bench_trainees
+
+    seconds = 2.0 if quick else 10.0
+    result["trainees_at_once"] = bench_trainees(trainees=4, seconds=seconds)
+    if not quick:  # the CB3's own control rate
+        result["trainees_at_once_125hz"] = bench_trainees(
+            trainees=4, seconds=seconds, control_rate=125
+        )
     return result

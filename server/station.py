@@ -14,6 +14,8 @@ requests down a pipe and gets one reply each:
     ("abort",)   → ("ok", None)        marked aborted; then it exits
     ("watch",)   → ("ok", url)         a read-only view of the same simulation (made once)
     ("status",)  → ("ok", {...})       t [s], running score (None until scorable), status
+    ("stats", n) → ("ok", {...})       cycles, overruns, t [s] and the lateness of the last n
+                                       cycles [s] (benchmarks)
 
 A parent that dies (even by ``kill -9``) closes the pipe: the station then flushes what it
 has, marks the attempt interrupted and exits, so no station outlives its server.
@@ -33,10 +35,15 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Any
 
+import numpy as np
+
 log = logging.getLogger(__name__)
 
 #: How often the running score is recomputed from the stored samples [s].
 RUNNING_SCORE_PERIOD = 2.0
+#: A station's B-mode frame rate and 3-D view update rate [Hz] (see `bench_stations`).
+IMAGE_RATE = 30.0
+RENDER_HZ = 30.0
 
 
 @dataclass(frozen=True)
@@ -54,6 +61,8 @@ class StationConfig:
         server_ports: The parent server's ports (their pages are trusted origins).
         allow_origins: Extra trusted origins (the server's ``--allow-origin``).
         token: The server's access token (None on loopback).
+        image_rate: B-mode frames per second [Hz].
+        render_hz: 3-D view updates per second [Hz].
     """
 
     db_path: str
@@ -66,6 +75,8 @@ class StationConfig:
     server_ports: tuple[int, ...] = ()
     allow_origins: tuple[str, ...] = ()
     token: str | None = None
+    image_rate: float = IMAGE_RATE
+    render_hz: float = RENDER_HZ
 
 
 def station_main(conn: Connection, config: StationConfig) -> None:
@@ -124,7 +135,7 @@ class _Station:
             self.runner = SimulationRunner(config.exercise)
             self.runner.start()
             self._parts.callback(self.runner.stop)
-            self.imaging = ImagingService(self.runner)
+            self.imaging = ImagingService(self.runner, rate=config.image_rate)
             self.imaging.start()
             self._parts.callback(self.imaging.stop)
             self.access = AccessPolicy(
@@ -149,6 +160,7 @@ class _Station:
                 port=0,
                 imaging=self.imaging,
                 access=self.access,
+                render_hz=config.render_hz,
                 mode="train",
                 notes=self.notes,
             )
@@ -186,13 +198,13 @@ class _Station:
                 next_score = time.monotonic() + RUNNING_SCORE_PERIOD
                 continue
             try:
-                reply: tuple[str, Any] = ("ok", self._answer(request[0]))
+                reply: tuple[str, Any] = ("ok", self._answer(*request))
             except Exception as exc:  # One bad request must not end the attempt.
                 reply = ("error", f"{type(exc).__name__}: {exc}")
             with contextlib.suppress(OSError):
                 conn.send(reply)
 
-    def _answer(self, request: str) -> Any:
+    def _answer(self, request: str, *args: Any) -> Any:
         if request in ("finish", "abort"):
             self._end(request)
             return None
@@ -204,6 +216,16 @@ class _Station:
                 score = self._score
             t = snapshot.time - self.recording.t0
             return {"t": t, "score": score, "status": snapshot.status}
+        if request == "stats":
+            snapshot = self.runner.latest
+            last = int(args[0]) if args else 0
+            lateness = self.runner.cycle_lateness()[-last:] if last > 0 else np.zeros(0)
+            return {
+                "t": snapshot.time,
+                "cycles": snapshot.cycles,
+                "overruns": snapshot.overruns,
+                "lateness": list(map(float, lateness)),
+            }
         raise ValueError(f"unknown station request {request!r}")
 
     def _rescore(self) -> None:
@@ -227,6 +249,7 @@ class _Station:
                 port=0,
                 imaging=self.imaging,
                 access=self.access,
+                render_hz=self.config.render_hz,
                 mode="watch",
                 notes=self.notes,
             )

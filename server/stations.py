@@ -34,7 +34,7 @@ from app.training.attempts import AttemptRecording, score_stored_attempt
 from app.training.store import Attempt, TrainingStore
 from app.training.trace import ScoringError
 
-from .station import StationConfig, station_main
+from .station import IMAGE_RATE, RENDER_HZ, StationConfig, station_main
 
 log = logging.getLogger(__name__)
 
@@ -225,6 +225,8 @@ class StationPool:
         allow_origins: Extra trusted origins.
         token: The server's access token (None on loopback).
         max_stations: Most attempts at once.
+        image_rate: Each station's B-mode frame rate [Hz].
+        render_hz: Each station's 3-D view update rate [Hz].
     """
 
     def __init__(
@@ -236,6 +238,8 @@ class StationPool:
         allow_origins: Sequence[str] = (),
         token: str | None = None,
         max_stations: int = MAX_STATIONS,
+        image_rate: float = IMAGE_RATE,
+        render_hz: float = RENDER_HZ,
     ) -> None:
         if max_stations < 1:
             raise ValueError(f"max_stations must be at least 1, got {max_stations!r}")
@@ -246,6 +250,7 @@ class StationPool:
         self.allow_origins = tuple(allow_origins)
         self.token = token
         self.max_stations = max_stations
+        self.image_rate, self.render_hz = image_rate, render_hz
         # spawn: a fresh interpreter, not a fork of this multi-threaded server. Not daemonic:
         # a station has a child of its own (its image worker); it exits when its pipe closes.
         self._context = multiprocessing.get_context("spawn")
@@ -313,6 +318,8 @@ class StationPool:
             server_ports=self.server_ports,
             allow_origins=self.allow_origins,
             token=self.token,
+            image_rate=self.image_rate,
+            render_hz=self.render_hz,
         )
         parent, child = self._context.Pipe()
         process = self._context.Process(
@@ -352,10 +359,12 @@ class StationPool:
             raise AttemptConflictError(_not_running(self.store, attempt_id))
         return station
 
-    def _request(self, station: _Station, request: str, timeout: float = REQUEST_TIMEOUT) -> Any:
+    def _request(
+        self, station: _Station, request: str, *args: Any, timeout: float = REQUEST_TIMEOUT
+    ) -> Any:
         with station.lock:
             try:
-                station.conn.send((request,))
+                station.conn.send((request, *args))
                 if not station.conn.poll(timeout):
                     raise StationError(
                         f"attempt {station.attempt_id}: its station did not answer {request!r} "
@@ -418,6 +427,11 @@ class StationPool:
                 )
             )
         return out
+
+    def stats(self, attempt_id: int, last_cycles: int = 0) -> dict[str, Any]:
+        """The station's loop counters: cycles, overruns, simulated time t [s], and the
+        lateness [s] of its last ``last_cycles`` cycles (benchmarks)."""
+        return dict(self._request(self._station(attempt_id), "stats", last_cycles))
 
     def pids(self) -> dict[int, int | None]:
         """Each running attempt's station process id (for benchmarks and tests)."""
