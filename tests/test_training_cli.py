@@ -161,3 +161,27 @@ def test_guided_against_unguided_shows_the_guided_attempts_smaller_path_error(db
                 assert client.get("/trainees/9/compare/stratus_line").status_code == 404
         finally:
             runner.stop()
+
+
+def test_serve_on_a_corrupt_database_is_one_line_exit_2_and_left_untouched(
+    tmp_path: Path,
+) -> None:
+    from browser_helpers import free_port, port_is_free
+
+    bad = tmp_path / "bad.db"
+    bad.write_bytes(b"SQLite format 3\x00" + b"\xff" * 4000)  # a header, then garbage
+    before = bad.read_bytes()
+    view, api = free_port(), free_port()
+    while api == view:
+        api = free_port()
+    result = subprocess.run(
+        [*SCANGUIDE, "serve", "--db", str(bad), "--port", str(view), "--api-port", str(api)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2, result.stderr
+    err = result.stderr.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and "Traceback" not in result.stderr, err
+    assert bad.read_bytes() == before
+    assert port_is_free(view) and port_is_free(api)
