@@ -41,7 +41,7 @@ from .replays import ReplayPool
 from .schemas import ControllerPatch, ExerciseRequest, FixturePatch, HandleRequest, PauseRequest
 from .security import AccessMiddleware, AccessPolicy, session_id
 from .stations import AttemptHost, SharedRunnerHost
-from .training_pages import LiveAttempt, training_pages_router
+from .training_pages import training_pages_router
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 STREAM_HZ = 50.0
@@ -123,24 +123,6 @@ def _detail_handler(status: int) -> Any:
 def _holder(request: Request) -> str:
     """The handle-holder id of an API client: ``api-`` + its X-Scanguide-Session."""
     return f"api-{session_id(request.headers)}"
-
-
-def live_attempts(host: AttemptHost) -> Callable[[], list[LiveAttempt]]:
-    """The instructor page's view of what runs where."""
-
-    def live() -> list[LiveAttempt]:
-        return [
-            LiveAttempt(
-                attempt_id=a.attempt_id,
-                trainee_id=a.trainee_id,
-                exercise=a.exercise,
-                guided=a.guided,
-                running_score=a.running_score,
-            )
-            for a in host.live()
-        ]
-
-    return live
 
 
 def create_app(
@@ -300,7 +282,7 @@ def create_app(
     if store is not None:
         host = attempts or SharedRunnerHost(runner, store, view_url=viser_url)
         api.include_router(training_router(host, store, replays))
-        api.include_router(training_pages_router(store, live_attempts=live_attempts(host)))
+        api.include_router(training_pages_router(store, live_attempts=host.live))
 
     @api.get("/", response_class=HTMLResponse)
     def index() -> str:

@@ -8,8 +8,6 @@ synthesis never take the GIL from the server's 500 Hz loop. One replay per attem
 
 from __future__ import annotations
 
-import contextlib
-import multiprocessing
 import threading
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -20,6 +18,7 @@ from pathlib import Path
 
 from app.errors import ScanguideError
 
+from .children import spawn_child, stop_child
 from .replay import replay_main
 
 #: Replays kept running at once.
@@ -69,7 +68,6 @@ class ReplayPool:
         self.allow_origins = list(allow_origins)
         self.token = token
         self.max_replays = max_replays
-        self._context = multiprocessing.get_context("spawn")
         self._lock = threading.Lock()
         self._replays: OrderedDict[int, _Replay] = OrderedDict()
 
@@ -93,41 +91,21 @@ class ReplayPool:
             return replay.url
 
     def _start(self, attempt_id: int) -> _Replay:
-        parent, child = self._context.Pipe()
-        process = self._context.Process(
-            target=replay_main,
-            args=(child, self.db_path, attempt_id, self.host, self.allow_origins),
+        process, conn, url = spawn_child(
+            replay_main,
+            (self.db_path, attempt_id, self.host, self.allow_origins),
             kwargs={"token": self.token, "server_ports": self.server_ports},
             name=f"replay-{attempt_id}",
             daemon=True,
+            timeout=START_TIMEOUT,
+            error=ReplayError,
+            what=f"the replay of attempt {attempt_id}",
         )
-        process.start()
-        child.close()
-        try:
-            if not parent.poll(START_TIMEOUT):
-                raise ReplayError(f"the replay of attempt {attempt_id} did not start in time")
-            kind, payload = parent.recv()
-        except (EOFError, OSError):
-            kind, payload = "error", f"the replay process exited with code {process.exitcode}"
-        except ReplayError:
-            process.kill()
-            parent.close()
-            raise
-        if kind != "ready":
-            process.join(5.0)
-            parent.close()
-            raise ReplayError(str(payload))
-        return _Replay(process=process, conn=parent, url=str(payload))
+        return _Replay(process=process, conn=conn, url=str(url))
 
     def _stop(self, attempt_id: int) -> None:
         replay = self._replays.pop(attempt_id)
-        with contextlib.suppress(OSError):
-            replay.conn.send("stop")
-        replay.process.join(5.0)
-        if replay.process.is_alive():
-            replay.process.kill()
-            replay.process.join(5.0)
-        replay.conn.close()
+        stop_child(replay.process, replay.conn, "stop", timeout=5.0)
 
     def close(self) -> None:
         """Stop every replay."""

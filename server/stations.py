@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import multiprocessing
 import os
 import threading
 import time
@@ -34,6 +33,7 @@ from app.training.attempts import AttemptRecording, score_stored_attempt
 from app.training.store import Attempt, TrainingStore
 from app.training.trace import ScoringError
 
+from .children import spawn_child, stop_child
 from .station import IMAGE_RATE, RENDER_HZ, StationConfig, station_main
 
 log = logging.getLogger(__name__)
@@ -251,9 +251,6 @@ class StationPool:
         self.token = token
         self.max_stations = max_stations
         self.image_rate, self.render_hz = image_rate, render_hz
-        # spawn: a fresh interpreter, not a fork of this multi-threaded server. Not daemonic:
-        # a station has a child of its own (its image worker); it exits when its pipe closes.
-        self._context = multiprocessing.get_context("spawn")
         self._lock = threading.Lock()
         self._stations: dict[int, _Station] = {}
         self._starting: set[int] = set()  # trainees whose station is being started
@@ -321,33 +318,25 @@ class StationPool:
             image_rate=self.image_rate,
             render_hz=self.render_hz,
         )
-        parent, child = self._context.Pipe()
-        process = self._context.Process(
-            target=station_main, args=(child, config), name=f"station-{trainee_id}"
+        # Not daemonic: a station has a child of its own (its image worker). It exits when
+        # its pipe closes, so it never outlives this server.
+        process, conn, ready = spawn_child(
+            station_main,
+            (config,),
+            name=f"station-{trainee_id}",
+            daemon=False,
+            timeout=START_TIMEOUT,
+            error=StationError,
+            what=f"the station for trainee {trainee_id}",
         )
-        process.start()
-        child.close()
-        try:
-            if not parent.poll(START_TIMEOUT):
-                raise StationError(f"the station for trainee {trainee_id} did not start in time")
-            kind, payload = parent.recv()
-        except (EOFError, OSError):
-            kind, payload = "error", f"the station exited with code {process.exitcode}"
-        except StationError:
-            process.kill()
-            raise
-        if kind != "ready":
-            process.join(5.0)
-            parent.close()
-            raise StationError(f"the station for trainee {trainee_id} failed: {payload}")
         return _Station(
             process=process,
-            conn=parent,
-            attempt_id=int(payload["attempt_id"]),
+            conn=conn,
+            attempt_id=int(ready["attempt_id"]),
             trainee_id=trainee_id,
             exercise=exercise,
             guided=guided,
-            url=str(payload["url"]),
+            url=str(ready["url"]),
             lock=threading.Lock(),
         )
 
@@ -453,11 +442,7 @@ class StationPool:
     def _forget(self, station: _Station) -> None:
         with self._lock:
             self._stations.pop(station.attempt_id, None)
-        station.process.join(10.0)
-        if station.process.is_alive():
-            station.process.kill()
-            station.process.join(5.0)
-        station.conn.close()
+        stop_child(station.process, station.conn, None)  # it exits once it has answered
         self.store.reap_orphans()
 
     def _watch_loop(self) -> None:

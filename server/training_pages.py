@@ -23,7 +23,7 @@ from pydantic import BaseModel, Field
 from app.training.attempts import report_data
 from app.training.curriculum import load_plan
 from app.training.errors import UnknownAttemptError, UnknownTraineeError
-from app.training.instructor import instructor_page_html
+from app.training.instructor import LiveView, instructor_page_html
 from app.training.progress import page, trainee_page_html, trainee_progress
 from app.training.report import ReportData, ReportError, report_pdf, report_png
 from app.training.store import TrainingStore
@@ -110,7 +110,7 @@ def _download(body: bytes, media_type: str, filename: str) -> Response:
 
 def training_pages_router(
     store: TrainingStore,
-    live_attempts: Callable[[], Sequence[LiveAttempt]] = lambda: (),
+    live_attempts: Callable[[], Sequence[LiveView]] = lambda: (),
     plan_name: str = "stratus",
 ) -> APIRouter:
     """The instructor's and trainees' pages, report downloads and progress JSON.
