@@ -199,7 +199,10 @@ def test_play_runs_at_the_chosen_speed_pause_holds_and_it_stops_at_the_end(
     rate, clock_rate = (t1 - t0) / (w1 - w0), (c1 - c0) / (w1 - w0)
     print(f"4x: {t1 - t0:.3f} s of replay shown in {w1 - w0:.3f} s of wall time ({rate:.2f}x)")
     assert 3.8 < clock_rate < 4.2
-    assert 2.5 < rate < 5.5  # the frames shown lag the clock by up to a render period or two
+    # The frames shown follow the clock (behind it by a render period or two; more on a busy
+    # machine, which is why this is not a timing bound): they move on, and catch up.
+    assert t1 > t0
+    eventually(lambda: viewer.current().t >= min(c1, viewer.duration), what="caught up")
     eventually(lambda: viewer.play_button.label == "Pause", what="button reads Pause")
     viewer.pause()
     held = eventually(lambda: not (f := viewer.current()).playing and f, what="paused").t
@@ -283,13 +286,13 @@ def test_fixture_states_are_those_of_the_recorded_errors_against_the_tolerances(
     before = viewer.recording.frame(PARAM_AT - 0.1).fixture("elevation_plane")
     after = viewer.recording.frame(PARAM_AT + 0.1).fixture("elevation_plane")
     assert (before.tolerance, after.tolerance) == (pytest.approx(2e-4), pytest.approx(WIDE_EPS))
-    # Off, the beam axis is still measured, from the recorded pose.
+    # Off, the beam axis is still measured (by the recording), as the recorded pose says.
     i = nearest(s, TOGGLE_AT + 0.5)
     off = viewer.recording.frame(float(s.t[i])).fixture("beam_axis")
-    assert math.isnan(s.fixture_errors["beam_axis"][i])
     measured = make_fixture(records.specs["beam_axis"]).error(
         s.tip_position[i], quat_to_mat(s.tip_wxyz[i])
     )
+    assert s.fixture_errors["beam_axis"][i] == pytest.approx(measured, abs=1e-9)
     assert off.state == "disabled" and off.error == pytest.approx(measured, abs=1e-9)
 
 
@@ -321,11 +324,14 @@ def test_an_unguided_attempt_draws_its_fixtures_disabled_but_measured(records: R
     viewer = ReplayViewer(records.db, records.unguided)
     try:
         s = viewer.recording.samples
-        assert not s.fixture_errors  # the controller measured nothing: every fixture was off
+        # Every fixture was off, and every one was measured all the same.
+        assert set(s.fixture_errors) == {f.name for f in viewer.recording.frame(0.0).fixtures}
         for t in np.linspace(0.0, viewer.duration, 7):
             frame = viewer.recording.frame(float(t))
             assert set(frame.states.values()) == {"disabled"}
-            assert all(math.isfinite(f.error) and f.error >= 0 for f in frame.fixtures)
+            for f in frame.fixtures:
+                recorded = s.fixture_errors[f.name][frame.index]
+                assert math.isfinite(f.error) and f.error == pytest.approx(recorded, abs=1e-12)
         viewer.render()
         assert {d.state for d in viewer.fixtures.drawings.values()} == {"disabled"}
     finally:

@@ -102,7 +102,23 @@ class AttemptRecording:
         self._steps += 1
         if self._steps % self._every == 0:
             state = self.session.state_view()
-            self._writer.put(SampleRow.from_state(state, t=state.time - self.t0))
+            row = SampleRow.from_state(state, t=state.time - self.t0)
+            off = self._errors_of_disabled_fixtures()
+            if off:
+                row = row._replace(fixture_errors={**row.fixture_errors, **off})
+            self._writer.put(row)
+
+    def _errors_of_disabled_fixtures(self) -> dict[str, float]:
+        """The controller leaves a fixture that is off out of the QP and unmeasured; an attempt
+        still measures it (m or rad), so that an unguided run shows what guidance would have
+        held (at the configuration the state was read at)."""
+        controller = self.session.controller
+        errors = {}
+        for fixture in controller.fixtures:
+            if not fixture.enabled:
+                p_world_frame, R_world_frame = controller.frame_pose(fixture.frame)
+                errors[fixture.name] = float(fixture.error(p_world_frame, R_world_frame))
+        return errors
 
     def event(self, kind: str, detail: Mapping[str, Any] | None = None) -> None:
         """Record an event (a fixture toggled, a parameter changed, …) at the current time."""

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import ScanguideError
+from .motion import MIN_SAMPLES
 
 if TYPE_CHECKING:
     from ..recording import Recorder
@@ -64,8 +65,10 @@ class AttemptTrace:
             if bad.size:
                 raise ScoringError(f"{name}[{bad[0]}]: not finite")
             object.__setattr__(self, name, array)
-        if n == 0:
-            raise ScoringError("t: no samples")
+        if n is None or n < MIN_SAMPLES:
+            raise ScoringError(
+                f"t: {n or 0} samples; at least {MIN_SAMPLES} are needed to score (jerk)"
+            )
         if np.any(np.diff(self.t) <= 0):
             i = int(np.flatnonzero(np.diff(self.t) <= 0)[0])
             raise ScoringError(f"t: must be strictly increasing; t[{i + 1}] ≤ t[{i}]")
