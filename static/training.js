@@ -57,16 +57,24 @@ function show(attempt) {
   $("attempt-id").textContent = attempt.id;
   $("attempt-mode").textContent = attempt.guided ? "(guided)" : "(unguided)";
   $("running-score").textContent = "—";
-  $("view").src = attempt.view_url || "about:blank";
   $("view-link").href = attempt.view_url || "#";
+  showFrame(true);
   poll = setInterval(async () => {
     try {
-      const live = (await call("GET", "/api/live")).find((a) => a.attempt_id === running.id);
-      if (live && live.running_score !== null) {
+      const live = (await call("GET", "/api/live")).find((a) => a.attempt_id === attempt.id);
+      // (a poll still in flight when the attempt finished finds it gone, or shown no more)
+      if (live && live.running_score !== null && running === attempt) {
         $("running-score").textContent = live.running_score.toFixed(0) + " / 100";
       }
     } catch (error) { report(error); }
   }, 2000);
+}
+
+// The attempt's 3-D view in the frame, or (opened in a tab of its own) not drawn twice.
+function showFrame(here) {
+  $("view").hidden = !here;
+  $("view").src = here && running && running.view_url ? running.view_url : "about:blank";
+  $("view-away").hidden = here;
 }
 
 async function listAttempts() {
@@ -114,13 +122,16 @@ $("finish").addEventListener("click", async () => {
   try {
     await call("POST", `/api/attempts/${running.id}/finish`);
     clearInterval(poll);
-    $("view").src = "about:blank";
     $("running").hidden = true;
-    $("start").hidden = false;
     running = null;
+    showFrame(true);
+    $("start").hidden = false;
     await listAttempts();
   } catch (error) { report(error); } finally { $("finish").disabled = false; }
 });
+
+$("view-link").addEventListener("click", () => { if (running && running.view_url) showFrame(false); });
+$("view-here").addEventListener("click", () => showFrame(true));
 
 (async () => {
   try {

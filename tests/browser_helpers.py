@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from playwright.sync_api import ConsoleMessage, Page
+from playwright.sync_api import ConsoleMessage, Frame, Page
 from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 
 # Chromium, its flags and free ports are shared with the benchmark (server/bench.py).
@@ -348,3 +348,82 @@ def image_stats(png: bytes, box: tuple[int, int, int, int] | None = None) -> dic
         "std": float(np.std(pixels.mean(axis=1))),
         "colors": float(len(colors)),
     }
+
+
+# ----- helpers shared by the training end-to-end tests ---------------------------------------
+
+
+def node_message_type(view: ViserPage, name: str) -> str:
+    """The type of a scene node's creation message, e.g. ``"FrameMessage"`` or
+    ``"TransformControlsMessage"`` (a draggable gizmo)."""
+    return str(
+        view.page.evaluate("(name) => window.__viserSceneTree.getState()[name].message.type", name)
+    )
+
+
+def drag_gizmo_arrow(
+    view: ViserPage,
+    world_direction: Sequence[float],
+    distance: float,
+    *,
+    camera: Camera,
+    node: str = "/handle",
+    steps: int = 8,
+    while_held: Callable[[], None] | None = None,
+) -> list[np.ndarray]:
+    """Drag the arrow of the transform gizmo ``node`` closest to a world direction by
+    ``distance`` [m], with the real mouse; returns the screen path.
+
+    ``steps`` mouse moves after the press (each waits for the renderer: few, where software
+    WebGL draws a few frames a second). ``camera`` is the camera the view was set up with
+    (viser's initial camera): the path is
+    projected with it, after checking that the browser's camera is still there (no orbit crept
+    in) and that our projection and three.js's agree on the grab point.
+
+    Raises:
+        AssertionError: The camera moved, no arrow is along the direction, or the projections
+            disagree.
+    """
+    shown, viewport, aspect = view.camera()
+    if not np.allclose(shown.position, camera.position, atol=1e-6):
+        raise AssertionError(f"the view's camera moved: {shown.position} != {camera.position}")
+    if abs(aspect - viewport.width / viewport.height) > 1e-6:
+        raise AssertionError(f"camera aspect {aspect} != canvas {viewport}")
+    position, rotation = view.node_world_pose(node)
+    scale = float(view.node_props(node)["scale"])
+    axis, sign = arrow_towards(rotation, world_direction)
+    d = np.asarray(world_direction, dtype=float)
+    if abs(axis.direction @ d) < 0.99 * np.linalg.norm(d):
+        raise AssertionError(f"no gizmo arrow along {world_direction}: {rotation}")
+    path = arrow_drag_path(
+        camera, viewport, position, axis, sign * distance, scale=scale, steps=steps
+    )
+    grab = position + axis.direction * scale * GRAB_FRACTION
+    in_page = view.project_in_page(grab.tolist())
+    if not np.allclose(path[0], in_page, atol=0.5):
+        raise AssertionError(f"projections disagree: {path[0]} != {in_page}")
+    view.drag(path, while_held=while_held)
+    return path
+
+
+def mesh_world_position_in(target: Page | Frame, name: str) -> np.ndarray | None:
+    """`ViserPage.mesh_world_position` in any page or frame (e.g. a viser view in an iframe)."""
+    result = target.evaluate(
+        """(name) => {
+          const m = window.__viserMutable;
+          const root = m && m.nodeRefFromName[''];
+          const node = m && m.nodeRefFromName[name];
+          if (!root || !node) return null;
+          let found = null;
+          node.traverse((o) => {
+            if (found !== null || !(o.isMesh || o.isInstancedMesh)) return;
+            const M = o.matrixWorld.clone();
+            if (o.isInstancedMesh) { o.getMatrixAt(0, M); M.premultiply(o.matrixWorld); }
+            M.premultiply(root.matrixWorld.clone().invert());
+            found = [M.elements[12], M.elements[13], M.elements[14]];
+          });
+          return found;
+        }""",
+        name,
+    )
+    return None if result is None else np.asarray(result, dtype=float)
