@@ -226,6 +226,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             exercise=args.exercise,
             allow_origins=args.allow_origin,
             db=None if args.db is None else Path(args.db),
+            station_rate=args.station_rate,
         )
     except KeyboardInterrupt:
         print("scanguide: stopped", flush=True)
@@ -369,6 +370,15 @@ def build_parser() -> argparse.ArgumentParser:
         default=[],
         metavar="ORIGIN",
         help="also accept browser requests from this origin, e.g. http://dash.local:3000",
+    )
+    serve.add_argument(
+        "--station-rate",
+        type=int,
+        choices=(125, 250, 500),
+        default=None,
+        metavar="HZ",
+        help="control rate of every training attempt (125, 250 or 500 Hz; default: the "
+        "exercise's own). On 2 cores, 4 trainees at once hold real time at 125 Hz",
     )
     _db_option(serve)
     serve.set_defaults(func=_cmd_serve)

@@ -52,18 +52,21 @@ def bench_trainees(
     Args:
         control_rate: Override the exercise's control rate [Hz] (None: its own, 500 Hz).
     """
-    overrides = () if control_rate is None else (f"control_rate={control_rate}",)
     with tempfile.TemporaryDirectory() as folder, TrainingStore(Path(folder) / "b.db") as store:
-        pool = StationPool(store, max_stations=trainees, image_rate=image_rate, render_hz=render_hz)
+        pool = StationPool(
+            store,
+            max_stations=trainees,
+            image_rate=image_rate,
+            render_hz=render_hz,
+            control_rate=control_rate,
+        )
         stop = threading.Event()
         clients: list[threading.Thread] = []
         try:
             attempts = []
             for i in range(trainees):
                 trainee = store.add_trainee(f"trainee {i + 1}").id
-                attempt_id, url = pool.start(
-                    trainee, "stratus_line", guided=True, overrides=overrides
-                )
+                attempt_id, url = pool.start(trainee, "stratus_line", guided=True)
                 attempts.append(attempt_id)
                 assert url is not None
                 client = threading.Thread(target=_drain_view, args=(url, stop), daemon=True)

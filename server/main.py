@@ -102,6 +102,7 @@ def serve(
     exercise: str = "stratus_line",
     allow_origins: Sequence[str] = (),
     db: Path | None = None,
+    station_rate: int | None = None,
 ) -> None:
     """Run until Ctrl-C (SIGINT) or SIGTERM, then stop every part and free both ports.
 
@@ -109,6 +110,7 @@ def serve(
         allow_origins: Browser origins trusted besides the servers' own (`server.security`).
             Bound beyond loopback, a token is made and printed in both addresses.
         db: The training records (SQLite; default `app.training.store.default_db_path()`).
+        station_rate: Control rate of every training attempt [Hz] (None: the exercise's).
 
     Raises:
         PortInUseError: ``port`` or ``api_port`` is taken (nothing is left running).
@@ -133,6 +135,7 @@ def serve(
                     server_ports=(port, api_port),
                     allow_origins=allow_origins,
                     token=access.token,
+                    control_rate=station_rate,
                 )
                 parts.callback(stations.close)
                 replays = ReplayPool(

@@ -227,6 +227,8 @@ class StationPool:
         max_stations: Most attempts at once.
         image_rate: Each station's B-mode frame rate [Hz].
         render_hz: Each station's 3-D view update rate [Hz].
+        control_rate: Every attempt's control rate [Hz] (None: its exercise's own). On a small
+            machine a lower rate lets more trainees hold real time (`server.bench_stations`).
     """
 
     def __init__(
@@ -240,6 +242,7 @@ class StationPool:
         max_stations: int = MAX_STATIONS,
         image_rate: float = IMAGE_RATE,
         render_hz: float = RENDER_HZ,
+        control_rate: float | None = None,
     ) -> None:
         if max_stations < 1:
             raise ValueError(f"max_stations must be at least 1, got {max_stations!r}")
@@ -251,6 +254,7 @@ class StationPool:
         self.token = token
         self.max_stations = max_stations
         self.image_rate, self.render_hz = image_rate, render_hz
+        self.rate_override = () if control_rate is None else (f"control_rate={control_rate:g}",)
         self._lock = threading.Lock()
         self._stations: dict[int, _Station] = {}
         self._starting: set[int] = set()  # trainees whose station is being started
@@ -288,7 +292,9 @@ class StationPool:
                 )
             self._starting.add(trainee_id)
         try:
-            station = self._spawn(trainee_id, exercise, guided, tuple(overrides), plan_step)
+            station = self._spawn(
+                trainee_id, exercise, guided, (*self.rate_override, *overrides), plan_step
+            )
         finally:
             with self._lock:
                 self._starting.discard(trainee_id)

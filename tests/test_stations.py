@@ -88,7 +88,7 @@ def test_two_trainees_train_at_once_each_in_their_own_process(store: TrainingSto
 
 def test_a_plan_step_runs_with_its_overrides_and_is_recorded(store: TrainingStore) -> None:
     ana = store.add_trainee("Ana").id
-    pool = StationPool(store)
+    pool = StationPool(store, control_rate=250)  # `scanguide serve --station-rate 250`
     overrides = ("fixtures.lateral_line.eps=0.001", "fixtures.beam_axis.eps=0.01")
     try:
         attempt_id, _ = pool.start(
@@ -103,7 +103,8 @@ def test_a_plan_step_runs_with_its_overrides_and_is_recorded(store: TrainingStor
     finally:
         pool.close()
     assert attempt.parameters["plan"] == "stratus" and attempt.parameters["step"] == "wider_line"
-    assert attempt.parameters["overrides"] == list(overrides)
+    assert attempt.parameters["overrides"] == ["control_rate=250", *overrides]
+    assert attempt.parameters["control_rate"] == 250
     line = next(f for f in attempt.parameters["fixtures"] if f["name"] == "lateral_line")
     assert line["eps"] == pytest.approx(0.001)
 
