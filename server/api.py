@@ -7,8 +7,9 @@ and wait for it, or read the latest immutable snapshot. They never touch MuJoCo.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
 
@@ -144,14 +145,27 @@ def create_app(
         viser_alive: Whether the 3-D view's server runs, for ``/api/health`` (None: no view).
         store: The training records (None: no trainees or attempts in this server).
         attempts: Where attempts run (`server.stations`; None: in ``runner``, one at a time).
-        replays: Where recorded attempts replay (`server.replays`; None: made on first use).
+        replays: Where recorded attempts replay (`server.replays`; None: a pool of this app's
+            own, stopped when the app shuts down).
     """
+    # Replays run in processes of their own: one made here is stopped with the app.
+    own_replays = None if replays is not None or store is None else ReplayPool(store.path)
+
+    @contextlib.asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        try:
+            yield
+        finally:
+            if own_replays is not None:
+                own_replays.close()
+
     api = FastAPI(
         title="scanguide",
         description="Robot-guided ultrasound with constrained-optimization virtual fixtures",
         version="0.1.0",
         # Any request may be refused by the access checks (server.security) or the size limit.
         responses=error_responses(400, 401, 403),
+        lifespan=lifespan,
     )
 
     install_error_handlers(api)
@@ -281,7 +295,9 @@ def create_app(
 
     if store is not None:
         host = attempts or SharedRunnerHost(runner, store, view_url=viser_url)
-        api.include_router(training_router(host, store, replays))
+        replay_pool = replays or own_replays
+        assert replay_pool is not None  # (made above whenever there is a store)
+        api.include_router(training_router(host, store, replay_pool))
         api.include_router(training_pages_router(store, live_attempts=host.live))
 
     @api.get("/", response_class=HTMLResponse)

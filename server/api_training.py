@@ -174,12 +174,8 @@ def _unavailable(exc: Exception) -> HTTPException:
     return HTTPException(status_code=503, detail=str(exc))
 
 
-def training_router(
-    attempts: AttemptHost, store: TrainingStore, replays: ReplayPool | None = None
-) -> APIRouter:
-    """Routes over where attempts run, the open training store and the replays (None: made
-    on first use, on loopback)."""
-    replay_pool: list[ReplayPool] = [] if replays is None else [replays]
+def training_router(attempts: AttemptHost, store: TrainingStore, replays: ReplayPool) -> APIRouter:
+    """Routes over where attempts run, the open training store and where replays run."""
     router = APIRouter()
     plan = load_plan(PLAN)
 
@@ -335,10 +331,8 @@ def training_router(
         if count < 2:
             body = f"<h1>Nothing to replay</h1><p>attempt {attempt_id} has {count} samples</p>"
             return HTMLResponse(_page("nothing to replay", body), status_code=409)
-        if not replay_pool:
-            replay_pool.append(ReplayPool(store.path))
         try:
-            url = replay_pool[0].url(attempt_id)
+            url = replays.url(attempt_id)
         except ReplayError as exc:
             body = f"<h1>No replay</h1><p>{html.escape(str(exc))}</p>"
             return HTMLResponse(_page("no replay", body), status_code=503)
