@@ -34,6 +34,7 @@ from app.training.report import ReportError, report_html
 from app.training.store import Attempt, Trainee, TrainingStore
 
 from .http_errors import COMMAND_RESPONSES, error_responses, unprocessable
+from .pages import PAGE_404, RecordId, not_found, page, page_not_found
 from .replays import ReplayError, ReplayPool
 from .stations import AttemptConflictError, AttemptHost, StationError
 
@@ -42,10 +43,6 @@ PLAN = "stratus"
 _TRAINING_PAGE = Path(__file__).resolve().parent.parent / "static" / "training.html"
 
 _STRICT = ConfigDict(extra="forbid", strict=True)
-
-
-#: A record id in a path (SQLite's integers are 64-bit).
-RecordId = Annotated[int, FastAPIPath(ge=1, le=2**62, description="record id")]
 
 
 class TraineeRequest(BaseModel):
@@ -138,27 +135,10 @@ def _total(attempt: Attempt) -> str:
     return "" if attempt.score is None else f"{attempt.score['total']:.1f}"
 
 
-_PAGE_404: dict[int | str, dict[str, Any]] = {404: {"description": "no such record (a page)"}}
 _REPORT_PAGE: dict[int | str, dict[str, Any]] = {
-    **_PAGE_404,
+    **PAGE_404,
     409: {"description": "too few samples for a report (a page)"},
 }
-
-
-def _page(title: str, body: str) -> str:
-    return (
-        f'<!doctype html><html lang="en"><head><meta charset="utf-8"><title>{title}</title>'
-        f'<link rel="stylesheet" href="/static/style.css"></head><body>{body}</body></html>'
-    )
-
-
-def _page_not_found(exc: Exception) -> HTMLResponse:
-    message = html.escape(str(exc))
-    return HTMLResponse(_page("not found", f"<h1>Not found</h1><p>{message}</p>"), status_code=404)
-
-
-def _not_found(exc: Exception) -> HTTPException:
-    return HTTPException(status_code=404, detail=str(exc))
 
 
 def _finite(values: Any) -> Any:
@@ -220,7 +200,7 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         try:
             store.trainee(body.trainee_id)
         except UnknownTraineeError as exc:
-            raise _not_found(exc) from None
+            raise not_found(exc) from None
         if body.exercise not in list_exercises():
             raise unprocessable(
                 "exercise", f"unknown exercise {body.exercise!r}; known: {list_exercises()}"
@@ -260,7 +240,7 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         try:
             return _attempt(attempts.finish(attempt_id))
         except UnknownAttemptError as exc:
-            raise _not_found(exc) from None
+            raise not_found(exc) from None
         except (AttemptConflictError, AttemptEndedError) as exc:
             raise _conflict(exc) from None
         except StationError as exc:
@@ -287,18 +267,18 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         "/attempts/{attempt_id}/watch",
         response_class=RedirectResponse,
         status_code=303,
-        responses={**_PAGE_404, 409: {"description": "the attempt is not running (a page)"}},
+        responses={**PAGE_404, 409: {"description": "the attempt is not running (a page)"}},
     )
     def watch_attempt(attempt_id: RecordId) -> Any:
         """Watch a running attempt, read-only: its probe, fixtures, image and running score."""
         try:
             url = attempts.watch_url(attempt_id)
         except UnknownAttemptError as exc:
-            return _page_not_found(exc)
+            return page_not_found(exc)
         except (AttemptConflictError, StationError) as exc:
             message = html.escape(str(exc))
             body = f"<h1>Nothing to watch</h1><p>{message}</p>"
-            return HTMLResponse(_page("not running", body), status_code=409)
+            return HTMLResponse(page("not running", body), status_code=409)
         return RedirectResponse(url, status_code=303)
 
     @router.get("/api/trainees/{trainee_id}/attempts", responses=error_responses(404))
@@ -307,7 +287,7 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         try:
             store.trainee(trainee_id)
         except UnknownTraineeError as exc:
-            raise _not_found(exc) from None
+            raise not_found(exc) from None
         return [_attempt(a) for a in store.attempts(trainee_id)]
 
     @router.get(
@@ -315,7 +295,7 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         response_class=RedirectResponse,
         status_code=303,
         responses={
-            **_PAGE_404,
+            **PAGE_404,
             409: {"description": "too few samples to replay (a page)"},
             503: {"description": "the replay could not start (a page)"},
         },
@@ -327,15 +307,15 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         try:
             count = len(store.samples(attempt_id))
         except UnknownAttemptError as exc:
-            return _page_not_found(exc)
+            return page_not_found(exc)
         if count < 2:
             body = f"<h1>Nothing to replay</h1><p>attempt {attempt_id} has {count} samples</p>"
-            return HTMLResponse(_page("nothing to replay", body), status_code=409)
+            return HTMLResponse(page("nothing to replay", body), status_code=409)
         try:
             url = replays.url(attempt_id)
         except ReplayError as exc:
             body = f"<h1>No replay</h1><p>{html.escape(str(exc))}</p>"
-            return HTMLResponse(_page("no replay", body), status_code=503)
+            return HTMLResponse(page("no replay", body), status_code=503)
         return RedirectResponse(url, status_code=303)
 
     @router.get("/training", response_class=FileResponse, include_in_schema=False)
@@ -349,7 +329,7 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         try:
             return _attempt(store.attempt(attempt_id))
         except UnknownAttemptError as exc:
-            raise _not_found(exc) from None
+            raise not_found(exc) from None
 
     @router.get("/api/attempts/{attempt_id}/samples", responses=error_responses(404))
     def samples(attempt_id: RecordId) -> dict[str, Any]:
@@ -357,7 +337,7 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         try:
             s = store.samples(attempt_id)
         except UnknownAttemptError as exc:
-            raise _not_found(exc) from None
+            raise not_found(exc) from None
         return {
             "t": s.t.tolist(),
             "q": s.q.tolist(),
@@ -376,10 +356,10 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         try:
             return HTMLResponse(report_html(report_data(store, attempt_id)))
         except UnknownAttemptError as exc:
-            return _page_not_found(exc)
+            return page_not_found(exc)
         except ReportError as exc:  # e.g. finished right after it started: nothing to draw
             body = f"<h1>No report</h1><p>{html.escape(str(exc))}</p>"
-            return HTMLResponse(_page("no report", body), status_code=409)
+            return HTMLResponse(page("no report", body), status_code=409)
 
     @router.get("/api/trainees/{trainee_id}/compare", responses=error_responses(404))
     def compare_attempts(
@@ -390,7 +370,7 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         try:
             comparison = compare(store, trainee_id, exercise)
         except UnknownTraineeError as exc:
-            raise _not_found(exc) from None
+            raise not_found(exc) from None
         return {
             "trainee": comparison.trainee,
             "exercise": comparison.exercise,
@@ -410,7 +390,7 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
     @router.get(
         "/trainees/{trainee_id}/compare/{exercise}",
         response_class=HTMLResponse,
-        responses=_PAGE_404,
+        responses=PAGE_404,
     )
     def compare_page(
         trainee_id: RecordId, exercise: Annotated[str, FastAPIPath(max_length=100)]
@@ -419,7 +399,7 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         try:
             comparison = compare(store, trainee_id, exercise)
         except UnknownTraineeError as exc:
-            return _page_not_found(exc)
-        return HTMLResponse(_page("comparison", comparison_html(comparison)))
+            return page_not_found(exc)
+        return HTMLResponse(page("comparison", comparison_html(comparison)))
 
     return router

@@ -10,13 +10,11 @@ page and returns the live attempts (`LiveAttempt`). The pages (`app.training.pro
 
 from __future__ import annotations
 
-import html
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Literal
 
 from fastapi import APIRouter, HTTPException
-from fastapi import Path as FastAPIPath
 from fastapi.responses import HTMLResponse, Response
 from pydantic import BaseModel, Field
 
@@ -24,16 +22,15 @@ from app.training.attempts import report_data
 from app.training.curriculum import load_plan
 from app.training.errors import UnknownAttemptError, UnknownTraineeError
 from app.training.instructor import LiveView, instructor_page_html
-from app.training.progress import page, trainee_page_html, trainee_progress
+from app.training.progress import trainee_page_html, trainee_progress
 from app.training.report import ReportData, ReportError, report_pdf, report_png
 from app.training.store import TrainingStore
 
 from .http_errors import ErrorMessage, error_responses
+from .pages import PAGE_404, RecordId, page_not_found
 
 #: A record id in a path (SQLite's integers are 64-bit).
-RecordId = Annotated[int, FastAPIPath(ge=1, le=2**62, description="record id")]
 
-_PAGE_404: dict[int | str, dict[str, object]] = {404: {"description": "no such record (a page)"}}
 _REPORT_ERRORS: dict[int | str, dict[str, object]] = {
     **error_responses(404),
     409: {"description": "the attempt has too few samples for a report", "model": ErrorMessage},
@@ -85,11 +82,6 @@ class ProgressOut(BaseModel):
     )
 
 
-def _page_not_found(exc: Exception) -> HTMLResponse:
-    message = html.escape(str(exc))
-    return HTMLResponse(page("not found", f"<h1>Not found</h1><p>{message}</p>"), status_code=404)
-
-
 def _report_data(store: TrainingStore, attempt_id: int) -> ReportData:
     """The attempt's report data; 404 for an unknown attempt, 409 for one without samples."""
     try:
@@ -131,13 +123,13 @@ def training_pages_router(
         """Every trainee: attempts, last attempt, score trend, curriculum step, live status."""
         return HTMLResponse(instructor_page_html(store, live_attempts(), plan_name))
 
-    @router.get("/trainees/{trainee_id}", response_class=HTMLResponse, responses=_PAGE_404)
+    @router.get("/trainees/{trainee_id}", response_class=HTMLResponse, responses=PAGE_404)
     def trainee_page(trainee_id: RecordId) -> HTMLResponse:
         """A trainee's attempts, progress per exercise and place in the curriculum."""
         try:
             return HTMLResponse(trainee_page_html(store, trainee_id, plan_name))
         except UnknownTraineeError as exc:
-            return _page_not_found(exc)
+            return page_not_found(exc)
 
     @router.get(
         "/attempts/{attempt_id}/report.png",
