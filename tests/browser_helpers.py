@@ -206,25 +206,7 @@ class ViserPage:
 
     def mesh_world_position(self, name: str) -> np.ndarray | None:
         """World position [m] of the first mesh (instance 0 if instanced) under a scene node."""
-        result = self.page.evaluate(
-            """(name) => {
-              const m = window.__viserMutable;
-              const root = m.nodeRefFromName[''];
-              const node = m.nodeRefFromName[name];
-              if (!node) return null;
-              let found = null;
-              node.traverse((o) => {
-                if (found !== null || !(o.isMesh || o.isInstancedMesh)) return;
-                const M = o.matrixWorld.clone();
-                if (o.isInstancedMesh) { o.getMatrixAt(0, M); M.premultiply(o.matrixWorld); }
-                M.premultiply(root.matrixWorld.clone().invert());
-                found = [M.elements[12], M.elements[13], M.elements[14]];
-              });
-              return found;
-            }""",
-            name,
-        )
-        return None if result is None else np.asarray(result, dtype=float)
+        return mesh_world_position_in(self.page, name)
 
     def node_props(self, name: str) -> dict[str, Any]:
         """The props of a scene node's creation message (e.g. a transform control's scale)."""
@@ -407,7 +389,8 @@ def drag_gizmo_arrow(
 
 
 def mesh_world_position_in(target: Page | Frame, name: str) -> np.ndarray | None:
-    """`ViserPage.mesh_world_position` in any page or frame (e.g. a viser view in an iframe)."""
+    """World position [m] of the first mesh (instance 0 if instanced) under a scene node, in
+    any viser page or frame (e.g. a view in an iframe); None while it is not there."""
     result = target.evaluate(
         """(name) => {
           const m = window.__viserMutable;
