@@ -16,8 +16,9 @@
   prediction_ratio_median: its median / controller_step_us median.
 - stratus_reconstruction_s (full runs only): `scanguide stratus stratus_line` over the whole
   60 mm sweep (`app.stratus_sa.run.run_stratus`, window 60 mm): pymust channel data at every
-  pose (acquire) and the synthetic-aperture DAS (beamform), with the pose count, scatterers and
-  image grid it used. Target ≤ 10 s (issue 11).
+  pose (acquire, on two processes) and the synthetic-aperture DAS (beamform), with the pose
+  count, scatterers and image grid it used. Target ≤ 10 s (issue 11). What is reused and what is
+  skipped is in `app.stratus_sa.reconstruct`'s docstring.
 - realtime_factor: simulated time / wall time of a whole headless `stratus_line` run at 500 Hz.
 """
 
@@ -149,9 +150,12 @@ def bench_realtime(name: str) -> float:
 
 def bench_stratus_reconstruction() -> dict[str, Any]:
     """Seconds to reconstruct the guided `stratus_line` sweep's whole 60 mm synthetic aperture."""
-    from .stratus_sa.run import run_stratus  # pymust loads only for this benchmark
+    # pymust loads only for this benchmark
+    from .stratus_sa.reconstruct import MAX_FREQUENCY_STEP
+    from .stratus_sa.run import run_stratus
 
-    result = run_stratus("stratus_line", window_mm=60.0)
+    workers = min(2, os.cpu_count() or 1)
+    result = run_stratus("stratus_line", window_mm=60.0, workers=workers)
     timing = result["timing_s"]
     return {
         "seconds": timing["acquire"] + timing["beamform"],
@@ -162,6 +166,8 @@ def bench_stratus_reconstruction() -> dict[str, Any]:
         "scatterers": result["scatterers"]["count"],
         "grid": [result["grid"]["rows"], result["grid"]["cols"]],
         "grid_spacing_m": result["grid"]["spacing_m"],
+        "workers": workers,
+        "frequency_step_max": MAX_FREQUENCY_STEP,
         "target_s": 10.0,
     }
 

@@ -153,8 +153,10 @@ def _cmd_stratus(args: argparse.Namespace) -> int:
         tracking_error_um=args.tracking_error_um,
         seed=args.seed,
         spacing_mm=args.spacing_mm,
+        window_mm=args.window_mm,
         n_speckle=args.speckle,
         out=out,
+        workers=args.workers,
     )
     single, synthetic = result["single"], result["synthetic"]
 
@@ -326,14 +328,23 @@ def _positive_mm(text: str) -> float:
     return _finite(text, unit="mm", zero_ok=False)
 
 
-def _seed(text: str) -> int:
+def _integer(text: str, *, low: int) -> int:
+    """An integer ≥ low, or an argparse error naming the text."""
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer ≥ 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer ≥ 0, got {text!r}")
+        raise argparse.ArgumentTypeError(f"must be an integer ≥ {low}, got {text!r}") from None
+    if value < low:
+        raise argparse.ArgumentTypeError(f"must be an integer ≥ {low}, got {text!r}")
     return value
+
+
+def _seed(text: str) -> int:
+    return _integer(text, low=0)
+
+
+def _positive_int(text: str) -> int:
+    return _integer(text, low=1)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -406,6 +417,21 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="S",
         help="pose spacing along the travel [mm] (default one element pitch, 0.3 mm)",
+    )
+    stratus.add_argument(
+        "--window-mm",
+        type=_positive_mm,
+        default=None,
+        metavar="W",
+        help="reconstruct the poses within W mm of the wire along the sweep (default one active "
+        "aperture, 9.6 mm; 60 for the whole sweep)",
+    )
+    stratus.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="processes simulating the poses (default: every CPU from 100 poses on, else 1)",
     )
     stratus.add_argument(
         "--speckle",

@@ -88,7 +88,7 @@ def test_synthetic_aperture_narrows_the_wire(wire_sweep, tmp_path):
     narrows it; measured 0.55. Required ≤ 0.6 and within 20 % of D / (D + L).
     """
     probe, acq, acquire_s = wire_sweep
-    n = acq.iq.shape[0]
+    n = len(acq)
     assert n == 33
     grid = WorldGrid.around(WIRE, R_SWEEP, half_width=2e-3, half_depth=0.6e-3, spacing=25e-6)
     t0 = time.perf_counter()
@@ -128,7 +128,7 @@ def test_peak_ratio_follows_the_monostatic_phase_model(wire_sweep):
     ratio is measured at the error-free peak, rms over 12 seeds; required within 20 %.
     """
     probe, acq, _ = wire_sweep
-    n = acq.iq.shape[0]
+    n = len(acq)
     grid = WorldGrid.around(WIRE, R_SWEEP, half_width=0.3e-3, half_depth=0.15e-3, spacing=25e-6)
     p_true, R_true = np.asarray(acq.sweep.p_world_probe), acq.sweep.R_world_probe
     reference = np.abs(beamform(acq, grid, p_true, R_true))

@@ -3,7 +3,8 @@
 Modules: `probe` (the pymust L11-5v, active sub-aperture, diverging-wave transmit), `scatterers`
 (the B-mode phantom's wire and speckle as 3-D world point scatterers), `poses` (recorded sweep,
 selection every Δs of travel, the seeded tracked-pose error model), `reconstruct` (simus RF at
-the actual poses, rf2iq, dasmtx of a world grid in each tracked frame, coherent sum), `quality`
+the actual poses over each echo window, rf2iq, pymust dasmtx's DAS of a world grid in each tracked
+frame, coherent sum), `quality`
 (wire −6 dB widths, peak ratio, side lobes, cyst CNR, the phase model, PNGs).
 
 probe = linear_probe("L11-5v", n_active=32)         # Verasonics L11-5v, 32 active elements
@@ -42,9 +43,11 @@ from .reconstruct import (
     acquire,
     acquire_sweep,
     beamform,
-    das_matrix,
+    das,
+    echo_window,
     reconstruct,
     simulate_rf,
+    transmit_distance,
 )
 from .scatterers import Scatterers, phantom_scatterers
 
@@ -61,7 +64,8 @@ __all__ = [
     "acquire_sweep",
     "beamform",
     "cyst_cnr_db",
-    "das_matrix",
+    "das",
+    "echo_window",
     "echo_frequency",
     "fwhm",
     "image_quality",
@@ -75,6 +79,7 @@ __all__ = [
     "sidelobe_db",
     "simulate_rf",
     "tracked_poses",
+    "transmit_distance",
     "wire_measures",
     "write_images",
 ]

@@ -62,6 +62,11 @@ class LinearProbe:
         return float(self.param.c) / self.fc
 
     @property
+    def element_x(self) -> np.ndarray:
+        """Lateral positions [m] of the active elements' centres (probe frame, z = 0)."""
+        return (np.arange(self.n_active) - (self.n_active - 1) / 2) * self.pitch
+
+    @property
     def aperture(self) -> float:
         """Active aperture n_active · pitch [m]."""
         return self.n_active * self.pitch

@@ -35,6 +35,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +80,26 @@ def check_tracking_error_um(value: float) -> float:
     if value < 0:
         raise ExerciseError(f"tracking error must be a finite number ≥ 0 µm, got {value!r}")
     return float(value)
+
+
+def _check_options(
+    tracking_error_um: float, spacing_mm: float | None, window_mm: float | None
+) -> float:
+    """The tracking error σ [µm], once it and the spacing and window [mm] are checked."""
+    sigma_um = check_tracking_error_um(tracking_error_um)
+    for name, value in (("spacing", spacing_mm), ("window", window_mm)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise ExerciseError(f"{name} must be a finite number > 0 mm, got {value!r}")
+    return sigma_um
+
+
+def _stage(
+    progress: Callable[[float, str], None] | None, stage: str, lo: float = 0.0, hi: float = 1.0
+) -> Callable[[float], None] | None:
+    """A per-stage progress callback mapping the stage's 0..1 onto [lo, hi] of the whole."""
+    if progress is None:
+        return None
+    return lambda fraction: progress(lo + (hi - lo) * fraction, stage)
 
 
 def _check_operator(name: str) -> str:
@@ -199,6 +220,8 @@ def _cyst_cnr(
     errors: PoseErrorModel,
     seed: int,
     out: Path | None,
+    workers: int | None = 1,
+    progress: Callable[[float], None] | None = None,
 ) -> dict[str, Any]:
     """Single-pose and synthetic CNR [dB] of `CNR_CYST` in N speckle scatterers (see module)."""
     phantom = Phantom(seed=0)
@@ -217,7 +240,14 @@ def _cyst_cnr(
         phantom, box_lo=box_lo, box_hi=box_hi, n_speckle=n_speckle, seed=seed
     )
     t0 = time.perf_counter()
-    acq = acquire(probe, scatterers, sweep, velocity=recording.velocity[index])
+    acq = acquire(
+        probe,
+        scatterers,
+        sweep,
+        velocity=recording.velocity[index],
+        workers=workers,
+        progress=None if progress is None else (lambda f: progress(0.9 * f)),
+    )
     grid = WorldGrid.around(
         centre_plane,
         R_ideal,
@@ -252,6 +282,7 @@ def run_stratus(
     window_mm: float | None = None,
     n_speckle: int = 0,
     out: Path | str | None = None,
+    workers: int | None = 1,
 ) -> dict[str, Any]:
     """Sweep an exercise, reconstruct its synthetic aperture, measure it; optionally write it.
 
@@ -265,6 +296,7 @@ def run_stratus(
             one active aperture, 9.6 mm).
         n_speckle: Speckle scatterers of the cyst CNR measure (0: none, `cnr_db` null).
         out: Folder for stratus.json, single.png, synthetic.png (None: write nothing).
+        workers: Processes simulating the poses (`acquire`; 1: this process; None: auto).
 
     Returns:
         The stratus.json content.
@@ -275,18 +307,75 @@ def run_stratus(
         UnknownNameError: On an unknown operator.
     """
     _check_operator(operator)
-    sigma_um = check_tracking_error_um(tracking_error_um)
-    for name, value in (("spacing", spacing_mm), ("window", window_mm)):
-        if value is not None and not (math.isfinite(value) and value > 0):
-            raise ExerciseError(f"{name} must be a finite number > 0 mm, got {value!r}")
+    sigma_um = _check_options(tracking_error_um, spacing_mm, window_mm)
     t_total = time.perf_counter()
     session, recording, info = record_sweep(exercise, operator=operator, seed=seed)
-    spec = session.exercise.stratus
-    point = np.asarray(spec["point"], dtype=float)
-    direction = np.asarray(spec["direction"], dtype=float)
-    direction = direction / np.linalg.norm(direction)
-    R_ideal = np.asarray(session.R_world_start, dtype=float)  # the line's orientation, both runs
+    result = reconstruct_recording(
+        recording,
+        stratus=session.exercise.stratus,
+        R_world_ideal=np.asarray(session.R_world_start, dtype=float),
+        tracking_error_um=sigma_um,
+        seed=seed,
+        spacing_mm=spacing_mm,
+        window_mm=window_mm,
+        n_speckle=n_speckle,
+        out=out,
+        source=str(session.exercise.source),
+        workers=workers,
+    )
+    result = {"exercise": session.exercise.name, "operator": operator, **result}
+    result["sweep"] = {**info, **result["sweep"]}
+    result["timing_s"]["run"] = result["sweep"].pop("run_s")
+    result["timing_s"]["total"] = time.perf_counter() - t_total
+    if out is not None:
+        (Path(out) / "stratus.json").write_text(json.dumps(result, indent=2) + "\n")
+    return result
 
+
+def reconstruct_recording(
+    recording: Sweep,
+    *,
+    stratus: dict[str, Any],
+    R_world_ideal: np.ndarray,
+    tracking_error_um: float = 0.0,
+    seed: int = 0,
+    spacing_mm: float | None = None,
+    window_mm: float | None = None,
+    n_speckle: int = 0,
+    out: Path | str | None = None,
+    source: str = "recording",
+    workers: int | None = 1,
+    progress: Callable[[float, str], None] | None = None,
+) -> dict[str, Any]:
+    """Reconstruct and measure the synthetic aperture of an already recorded sweep.
+
+    This is the part of `run_stratus` after the run: the live panel and the training report call
+    it on a session's or an attempt's trace (`Sweep.from_trace`).
+
+    Args:
+        recording: The recorded tip poses from the exercise's `[stratus].start` on.
+        stratus: The exercise's `[stratus]` table (`point`, `direction` of the ideal line).
+        R_world_ideal: The ideal probe orientation along the line (the exercise's start).
+        tracking_error_um, seed, spacing_mm, window_mm, n_speckle: As in `run_stratus`.
+        out: Folder for single.png and synthetic.png (None: write nothing).
+        source: Named in errors (the exercise file, or the attempt).
+        workers: Processes simulating the poses (`acquire`).
+        progress: Called with (fraction done 0..1, stage) as the poses are simulated and summed.
+
+    Returns:
+        The stratus.json content without the run's own fields (exercise, operator, run time).
+
+    Raises:
+        ExerciseError: On a bad tracking error, spacing or window (named), or when no recorded
+            pose sees the wire.
+    """
+    sigma_um = _check_options(tracking_error_um, spacing_mm, window_mm)
+    if not stratus:
+        raise ExerciseError(f"{source}: no [stratus] table: nothing to reconstruct")
+    point = np.asarray(stratus["point"], dtype=float)
+    direction = np.asarray(stratus["direction"], dtype=float)
+    direction = direction / np.linalg.norm(direction)
+    R_ideal = np.asarray(R_world_ideal, dtype=float)  # the line's orientation, both operators
     probe = linear_probe("L11-5v", n_active=32)
     spacing = probe.pitch if spacing_mm is None else spacing_mm * 1e-3
     window = probe.aperture if window_mm is None else window_mm * 1e-3
@@ -295,7 +384,7 @@ def run_stratus(
     index = _near(recording, wire, direction, spacing, window)
     if index.size < 2:
         raise ExerciseError(
-            f"{session.exercise.source}: {index.size} recorded pose(s) within {window * 1e3:g} mm"
+            f"{source}: {index.size} recorded pose(s) within {window * 1e3:g} mm"
             " of the wire along the sweep: nothing to reconstruct"
         )
     sweep = recording.take(index)
@@ -309,14 +398,29 @@ def run_stratus(
         Phantom(seed=0), box_lo=box_lo, box_hi=box_hi, wire_spacing=WIRE_SPACING
     )
     t0 = time.perf_counter()
-    acq = acquire(probe, scatterers, sweep, velocity=velocity)
+    # With speckle the cyst's acquisition follows: the wire's share of the progress is 1/3.
+    share = 1.0 if n_speckle <= 0 else 1 / 3
+    acq = acquire(
+        probe,
+        scatterers,
+        sweep,
+        velocity=velocity,
+        workers=workers,
+        progress=_stage(progress, "simulate", 0.0, 0.85 * share),
+    )
     acquire_s = time.perf_counter() - t0
     grid = WorldGrid.around(
         wire, R_ideal, half_width=GRID_HALF_WIDTH, half_depth=GRID_HALF_DEPTH, spacing=GRID_SPACING
     )
     errors = PoseErrorModel(tracking_sigma_m=sigma_um * 1e-6, seed=seed)
     t0 = time.perf_counter()
-    recon = reconstruct(acq, grid, errors, single_index=single)
+    recon = reconstruct(
+        acq,
+        grid,
+        errors,
+        single_index=single,
+        progress=_stage(progress, "beamform", 0.85 * share, share),
+    )
     beamform_s = time.perf_counter() - t0
     quality = image_quality(recon)
     folder = None if out is None else Path(out)
@@ -334,13 +438,13 @@ def run_stratus(
             errors=errors,
             seed=seed,
             out=folder,
+            workers=workers,
+            progress=_stage(progress, "cyst", share, 1.0),
         )
     quality["single"]["cnr_db"] = cnr["single"]
     quality["synthetic"]["cnr_db"] = cnr["synthetic"]
 
     result: dict[str, Any] = {
-        "exercise": session.exercise.name,
-        "operator": operator,
         "tracking_error_um": sigma_um,
         "seed": seed,
         "poses": quality["poses"],
@@ -368,21 +472,15 @@ def run_stratus(
         "cnr": {**cnr, "n_speckle": n_speckle},
         "pose_errors": errors.describe(),
         "sweep": {
-            **info,
             # Deviation of the reconstructed poses from the ideal line and orientation: known to
             # the tracking, so it costs the synthetic aperture nothing but coverage.
             "deviation": _deviation(sweep, point, direction, R_ideal),
             "lateral_extent_mm": float(np.ptp(p @ direction)) * 1e3,
         },
-        "timing_s": {
-            "run": info["run_s"],
-            "acquire": acquire_s,
-            "beamform": beamform_s,
-            "total": time.perf_counter() - t_total,
-        },
+        "timing_s": {"acquire": acquire_s, "beamform": beamform_s},
     }
-    result["sweep"].pop("run_s")
     if folder is not None:
         write_images(recon, folder)
-        (folder / "stratus.json").write_text(json.dumps(result, indent=2) + "\n")
+    if progress is not None:
+        progress(1.0, "done")
     return result
