@@ -372,6 +372,11 @@ def reconstruct_recording(
     sigma_um = _check_options(tracking_error_um, spacing_mm, window_mm)
     if not stratus:
         raise ExerciseError(f"{source}: no [stratus] table: nothing to reconstruct")
+    if len(recording) < 2:
+        raise ExerciseError(
+            f"{source}: {len(recording)} recorded pose(s) from [stratus].start on: nothing to"
+            " reconstruct"
+        )
     point = np.asarray(stratus["point"], dtype=float)
     direction = np.asarray(stratus["direction"], dtype=float)
     direction = direction / np.linalg.norm(direction)
