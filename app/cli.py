@@ -1,5 +1,5 @@
-"""Command line: `scanguide exercises | run | stratus | serve | bench | trainees | attempts |
-report | export`.
+"""Command line: `scanguide exercises | run | stratus | study | serve | bench | trainees |
+attempts | report | export`.
 
 Bad files or arguments print one line naming the file, key and problem, and exit with code 2.
 Ctrl-C (SIGINT) during `run` stops after the current control step, writes what was recorded so far
@@ -176,6 +176,43 @@ def _cmd_stratus(args: argparse.Namespace) -> int:
             f"synthetic {synthetic['cnr_db']:.1f} dB (images in {out / 'cyst'})"
         )
     print(f"wrote {out / 'stratus.json'}, {out / 'single.png'} and {out / 'synthetic.png'}")
+    return EXIT_OK
+
+
+def _cmd_study(args: argparse.Namespace) -> int:
+    from .study import RESULTS_FILE, load_study, plot_results, run_study
+
+    if args.target[0] == "plot":
+        if len(args.target) != 2:
+            raise ExerciseError("study plot: expected one RESULTS.parquet (out/results.parquet)")
+        try:
+            paths = plot_results(Path(args.target[1]), Path(args.out), metrics=args.metric)
+        except ValueError as error:
+            raise ExerciseError(f"study plot: {error}") from None
+        for path in paths:
+            print(f"wrote {path}")
+        return EXIT_OK
+    if len(args.target) != 1:
+        raise ExerciseError(f"study: expected one STUDY.toml or `plot RESULTS`, got {args.target}")
+    spec = load_study(args.target[0])
+    out = Path(args.out)
+    rows = run_study(
+        spec,
+        out,
+        workers=args.workers,
+        ray_address=args.ray,
+        retry_failed=args.retry_failed,
+        progress=not args.quiet,
+    )
+    mine = {run.run_id for run in spec.runs()}
+    done = [row for row in rows if row["run_id"] in mine]
+    failed = [row for row in done if row.get("status") == "failed"]
+    print(
+        f"study {spec.source}: {len(done)} of {len(mine)} runs in {out / RESULTS_FILE}, "
+        f"{len(failed)} failed"
+    )
+    for row in failed[:5]:
+        print(f"  failed {row['run_id']} seed {row['seed']}: {row['error']}")
     return EXIT_OK
 
 
@@ -448,6 +485,43 @@ def build_parser() -> argparse.ArgumentParser:
         help="write DIR/stratus.json, DIR/single.png, DIR/synthetic.png",
     )
     stratus.set_defaults(func=_cmd_stratus)
+    study = sub.add_parser(
+        "study",
+        help="run a parameter study (STUDY.toml) into DIR/results.parquet, or plot one",
+        description="scanguide study STUDY.toml --out DIR: run every run of the study on a "
+        "process pool (or Ray) into DIR/results.parquet, skipping runs already there. "
+        "scanguide study plot RESULTS.parquet --out DIR: a figure per metric and factor.",
+    )
+    study.add_argument("target", nargs="+", metavar="STUDY.toml | plot RESULTS.parquet")
+    study.add_argument("--out", required=True, metavar="DIR", help="results (or figures) folder")
+    study.add_argument(
+        "--workers",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="processes (or local Ray CPUs; default every CPU)",
+    )
+    study.add_argument(
+        "--ray",
+        nargs="?",
+        const="local",
+        default=None,
+        metavar="ADDRESS",
+        help="run on Ray: a local Ray (no ADDRESS) or a running cluster (`ray start --head`)",
+    )
+    study.add_argument(
+        "--retry-failed", action="store_true", help="run again the runs that failed before"
+    )
+    study.add_argument("--quiet", action="store_true", help="no progress bar")
+    study.add_argument(
+        "--metric",
+        action="append",
+        default=None,
+        metavar="M",
+        help="plot: a metric column (repeatable; default each fixture's max error, the solve "
+        "time's median and the real-time factor)",
+    )
+    study.set_defaults(func=_cmd_study)
     trainees = sub.add_parser("trainees", help="list the trainees of the training records")
     _db_option(trainees)
     trainees.set_defaults(func=_cmd_trainees)

@@ -1,0 +1,238 @@
+"""Run a study: every run headless, on a process pool (default) or on Ray, into one Parquet file.
+
+    rows = run_study(load_study("studies/n_eps.toml"), Path("out"))        # local process pool
+    rows = run_study(spec, Path("out"), ray_address="local")               # a local Ray (--ray)
+    rows = run_study(spec, Path("out"), ray_address="10.0.0.5:6379")       # a cluster
+
+`DIR/results.parquet` has one row per run: `run_id`, `exercise`, `seed`, `seconds`, one column
+per factor (named by its `--set` key), `status` ("ok" or "failed"), `error` (the exception, for a
+failed run), `run_wall_s` (wall time of the run, load included), and every number of the run's
+summary (`Session.summary`, flattened with dots: `fixtures.lateral_line.error.max` [m],
+`solve_time_us.p50` [µs], `realtime_factor`, …). A run is a pure function of its exercise,
+factor values, seed and seconds, so the same seeds give the same rows on the pool and on Ray
+(wall-clock columns aside: `run_wall_s`, `wall_time_s`, `realtime_factor`, `*_time_us.*`).
+
+Resumable: rows already in the file (by `run_id`) are skipped, failed ones too unless
+`retry_failed`. The file is rewritten (atomically: a temporary file, then a rename) every
+`FLUSH_S` seconds while the study runs and when it ends or is interrupted, so an interrupted
+study loses at most that much work. A failing run is a row with its error, never the study's end.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import multiprocessing
+import os
+import threading
+import time
+import traceback
+from collections.abc import Callable, Generator, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .spec import Run, StudySpec
+
+RESULTS_FILE = "results.parquet"
+#: Seconds between rewrites of the results file while a study runs.
+FLUSH_S = 5.0
+#: Columns that hold wall-clock measurements (they differ between two runs of the same run).
+WALL_CLOCK_COLUMNS = ("run_wall_s", "wall_time_s", "realtime_factor")
+FACTORS_METADATA = "scanguide.factors"
+
+
+def is_wall_clock(column: str) -> bool:
+    """Whether a column is a wall-clock measurement (differs between runs of the same run)."""
+    return column in WALL_CLOCK_COLUMNS or "_time_us." in column
+
+
+def flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
+    """Numbers, booleans and strings of a nested dict, keyed by dotted paths."""
+    out: dict[str, Any] = {}
+    if isinstance(tree, dict):
+        for key, value in tree.items():
+            out.update(flatten(value, f"{prefix}{key}."))
+    elif isinstance(tree, bool | int | float | str) and prefix:
+        out[prefix[:-1]] = tree
+    return out
+
+
+def run_one(run: Run) -> dict[str, Any]:
+    """Run one study run headless and return its row (never raises on the run's own failure)."""
+    from app.session import Session
+
+    row: dict[str, Any] = {
+        "run_id": run.run_id,
+        "exercise": run.exercise,
+        "seed": run.seed,
+        "seconds": run.seconds,
+        **dict(run.factors),
+    }
+    t0 = time.perf_counter()
+    try:
+        session = Session.load(run.exercise, overrides=run.overrides, seed=run.seed)
+        seconds = session.duration if run.seconds is None else run.seconds
+        session.recorder.reserve(int(round(seconds / session.sim.control_dt)))
+        session.run(seconds)
+        summary = session.summary()
+    except Exception as error:  # recorded in the row: one bad run never ends the study
+        last = traceback.extract_tb(error.__traceback__)[-1]
+        row.update(
+            status="failed",
+            error=f"{type(error).__name__}: {error} ({Path(last.filename).name}:{last.lineno})",
+            run_wall_s=time.perf_counter() - t0,
+        )
+        return row
+    metrics = flatten(summary)
+    metrics.pop("exercise", None)
+    row.update(status="ok", error=None, run_wall_s=time.perf_counter() - t0, **metrics)
+    return row
+
+
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """The rows of a results file ([] if there is none)."""
+    if not path.is_file():
+        return []
+    return pq.read_table(path).to_pylist()
+
+
+def write_rows(path: Path, rows: Sequence[dict[str, Any]], factors: Sequence[str] = ()) -> None:
+    """Write rows to Parquet atomically (columns: the union of the rows' keys, first seen first).
+
+    The factor columns are named in the file's metadata (`scanguide.factors`, JSON), which is
+    how `study plot` tells factors from metrics.
+    """
+    columns: dict[str, None] = {}
+    for row in rows:
+        columns.update(dict.fromkeys(row))
+    table = pa.Table.from_pylist([{c: row.get(c) for c in columns} for row in rows])
+    table = table.replace_schema_metadata({FACTORS_METADATA: json.dumps(list(factors))})
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+
+
+def _failed(run: Run, error: BaseException) -> dict[str, Any]:
+    return {
+        "run_id": run.run_id,
+        "exercise": run.exercise,
+        "seed": run.seed,
+        "seconds": run.seconds,
+        **dict(run.factors),
+        "status": "failed",
+        "error": f"{type(error).__name__}: {error}",
+        "run_wall_s": None,
+    }
+
+
+def _pool(todo: Sequence[Run], workers: int) -> Generator[dict[str, Any], None, None]:
+    if workers == 1:
+        for run in todo:
+            yield run_one(run)
+        return
+    # fork shares the imported engine; a process with other threads (a server) spawns instead.
+    fork = threading.active_count() == 1 and "fork" in multiprocessing.get_all_start_methods()
+    context = multiprocessing.get_context("fork" if fork else "spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        futures = {pool.submit(run_one, run): run for run in todo}
+        for future in as_completed(futures):
+            try:
+                yield future.result()
+            except Exception as error:  # a worker that died: the run is recorded as failed
+                yield _failed(futures[future], error)
+
+
+def _ray(todo: Sequence[Run], address: str, workers: int) -> Generator[dict[str, Any], None, None]:
+    import ray
+
+    started = not ray.is_initialized()
+    if started:
+        if address == "local":
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(run_one)
+        pending = {task.remote(run): run for run in todo}
+        waiting = list(pending)
+        while waiting:
+            done, waiting = ray.wait(waiting, num_returns=1)
+            try:
+                yield ray.get(done[0])
+            except Exception as error:  # the task's worker died
+                yield _failed(pending[done[0]], error)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def run_study(
+    spec: StudySpec,
+    out_dir: Path,
+    *,
+    workers: int | None = None,
+    ray_address: str | None = None,
+    retry_failed: bool = False,
+    progress: bool = True,
+    on_row: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Run the study's missing runs and write `out_dir/results.parquet`; return all its rows.
+
+    Args:
+        spec: The study.
+        out_dir: Output folder (created); its results file is resumed if present.
+        workers: Processes (or Ray CPUs for a local Ray); default every CPU.
+        ray_address: None: a local process pool; "local": a Ray started here with `workers`
+            CPUs; else the address of a running Ray cluster (`ray start --head`).
+        retry_failed: Run again the runs that failed in the file.
+        progress: Show a progress bar (tqdm, on stderr): runs done, rate, ETA.
+        on_row: Called with each new row (tests, custom logging).
+    """
+    from tqdm import tqdm
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / RESULTS_FILE
+    rows = read_rows(path)
+    if retry_failed:
+        rows = [row for row in rows if row.get("status") != "failed"]
+    have = {row["run_id"] for row in rows}
+    runs = spec.runs()
+    todo = [run for run in runs if run.run_id not in have]
+    count = workers or os.cpu_count() or 1
+    if count < 1:
+        raise ValueError(f"workers must be ≥ 1, got {workers}")
+    results = (
+        _pool(todo, min(count, max(1, len(todo))))
+        if ray_address is None
+        else _ray(todo, ray_address, count)
+    )
+    bar = tqdm(
+        total=len(runs),
+        initial=len(runs) - len(todo),
+        unit="run",
+        desc=Path(spec.source).stem,
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    last_flush = time.monotonic()
+    try:
+        with contextlib.closing(results):  # an interrupt shuts the pool (or Ray) down
+            for row in results:
+                rows.append(row)
+                bar.update(1)
+                if row.get("status") == "failed":
+                    bar.set_postfix_str(f"failed: {sum(r.get('status') == 'failed' for r in rows)}")
+                if on_row is not None:
+                    on_row(row)
+                if time.monotonic() - last_flush > FLUSH_S:
+                    write_rows(path, rows, spec.factor_keys)
+                    last_flush = time.monotonic()
+    finally:
+        bar.close()
+        if rows:
+            write_rows(path, rows, spec.factor_keys)
+    return rows
