@@ -175,6 +175,26 @@ class Snapshot:
         raise KeyError(name)
 
 
+@dataclass(frozen=True)
+class RecordedTrace:
+    """The running session's trace so far, as the simulation thread handed it over.
+
+    Attributes:
+        exercise: The exercise's name.
+        trace: The kept rows (`app.recording.Recorder.array`), read-only, oldest first; the
+            recorder never writes these rows again, so any thread may read them.
+        columns: The trace's column names.
+        stratus: The exercise's ``[stratus]`` table (None: the exercise has none).
+        R_world_start: The probe orientation at the start (3, 3): the ideal sweep's.
+    """
+
+    exercise: str
+    trace: np.ndarray
+    columns: tuple[str, ...]
+    stratus: Mapping[str, Any] | None
+    R_world_start: np.ndarray
+
+
 def _readonly(array: np.ndarray) -> np.ndarray:
     array.setflags(write=False)
     return array
@@ -450,6 +470,27 @@ class SimulationRunner:
             self._record_event("parameter_changed", {"controller": checked})
 
         self.call(apply)
+
+    def recorded_trace(self) -> RecordedTrace:
+        """The running session's trace so far (e.g. to reconstruct its STRATUS sweep).
+
+        The simulation thread only takes a view of the recorder's rows (joining its blocks when
+        there are several: about 1 ms for the 60 s kept); callers copy what they need.
+        """
+
+        def take() -> RecordedTrace:
+            session = self._session
+            stratus = session.exercise.stratus
+            return RecordedTrace(
+                exercise=session.exercise.name,
+                trace=session.recorder.array(),
+                columns=tuple(session.recorder.columns),
+                stratus=dict(stratus) if stratus else None,
+                R_world_start=_readonly(session.R_world_start.copy()),
+            )
+
+        result: RecordedTrace = self.call(take)
+        return result
 
     def reset(self) -> None:
         name = self._session.exercise.name

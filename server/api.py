@@ -31,6 +31,7 @@ from app.runtime import (
 )
 from app.training.store import TrainingStore
 
+from .api_stratus import stratus_router
 from .api_training import training_router
 from .health import HEALTH_RESPONSES, HealthMonitor, health_response
 from .http_errors import (
@@ -59,6 +60,7 @@ from .schemas import (
 )
 from .security import AccessMiddleware, AccessPolicy, session_id
 from .stations import AttemptHost, SharedRunnerHost
+from .stratus_live import LiveReconstructions
 from .training_pages import training_pages_router
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
@@ -198,6 +200,7 @@ def create_app(
     store: TrainingStore | None = None,
     attempts: AttemptHost | None = None,
     replays: ReplayPool | None = None,
+    reconstructions: LiveReconstructions | None = None,
 ) -> FastAPI:
     """The FastAPI application over a running SimulationRunner (and its imaging service).
 
@@ -209,6 +212,8 @@ def create_app(
         attempts: Where attempts run (`server.stations`; None: in ``runner``, one at a time).
         replays: Where recorded attempts replay (`server.replays`; None: a pool of this app's
             own, stopped when the app shuts down).
+        reconstructions: The live STRATUS reconstructions (`server.stratus_live`), shared
+            with the 3-D view's panel (None: this app's own, over ``runner``).
     """
     # Replays run in processes of their own: one made here is stopped with the app.
     own_replays = None if replays is not None or store is None else ReplayPool(store.path)
@@ -381,6 +386,9 @@ def create_app(
                 await asyncio.sleep(1.0 / STREAM_HZ)
         except (WebSocketDisconnect, RuntimeError):
             return
+
+    # POST /api/stratus/reconstruct and its job's status and images.
+    api.include_router(stratus_router(reconstructions or LiveReconstructions(runner)))
 
     # GET/PUT /api/image/settings: gain, depth and TGC of the live image.
     api.include_router(imaging_router(imaging), responses=COMMAND_RESPONSES)

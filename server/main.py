@@ -34,6 +34,7 @@ from .limits import uvicorn_config
 from .replays import ReplayPool
 from .security import AccessPolicy
 from .stations import StationPool
+from .stratus_live import LiveReconstructions
 
 VIEW = "3-D view"
 API = "API"
@@ -153,7 +154,16 @@ def serve(
                 imaging = ImagingService(runner)
                 imaging.start()
                 parts.callback(imaging.stop)
-                viser_app = ViserApp(runner, host=host, port=port, imaging=imaging, access=access)
+                # The panel's and the API's reconstructions: one at a time.
+                reconstructions = LiveReconstructions(runner)
+                viser_app = ViserApp(
+                    runner,
+                    host=host,
+                    port=port,
+                    imaging=imaging,
+                    access=access,
+                    reconstructions=reconstructions,
+                )
                 parts.callback(viser_app.stop)
                 if port != 0 and viser_app.server.get_port() != port:
                     raise PortInUseError(port, VIEW, host)  # taken since the check above
@@ -167,6 +177,7 @@ def serve(
                     store=store,
                     attempts=stations,
                     replays=replays,
+                    reconstructions=reconstructions,
                 )
                 config = uvicorn_config(api, host=host, port=api_port)
                 view_url = access.url_with_token(viser_app.url)

@@ -45,12 +45,14 @@ from app.runtime import (
 
 from .imaging import ImagingService
 from .security import AccessPolicy
+from .stratus_live import LiveReconstructions
 from .viser_fixtures import FixtureLayer
 from .viser_guard import guarded
 from .viser_gui import ControlPanel, fixture_structure
 from .viser_hand import DragPhase, DragSample, HandleGizmo, HandleMarker, HandView
 from .viser_probe import ProbeView
 from .viser_scene import RobotView, apply_default_camera, default_camera, set_client_camera
+from .viser_stratus import StratusReconstructionPanel
 
 log = logging.getLogger(__name__)
 
@@ -91,6 +93,8 @@ class ViserApp:
         mode: What this view may do (:data:`ViewMode`).
         notes: Markdown shown at the top of the panel, refreshed at 10 Hz by the render
             thread (e.g. an attempt's running score); None: no notes.
+        reconstructions: The live STRATUS reconstructions behind the panel's "Reconstruct
+            sweep" (`server.stratus_live`), shared with the HTTP API (None: this view's own).
     """
 
     def __init__(
@@ -104,6 +108,7 @@ class ViserApp:
         access: AccessPolicy | None = None,
         mode: ViewMode = "operate",
         notes: Callable[[], str] | None = None,
+        reconstructions: LiveReconstructions | None = None,
     ) -> None:
         if mode not in _LOCKED:
             raise ValueError(f"mode must be one of {sorted(_LOCKED)}, got {mode!r}")
@@ -160,6 +165,13 @@ class ViserApp:
                 snapshot=snapshot,
                 order=4.5,
                 controls=mode != "watch",
+            )
+            self.reconstructions = reconstructions or LiveReconstructions(runner)
+            self.stratus = StratusReconstructionPanel(
+                self.server,
+                folder=self.probe.stratus_folder,
+                live=self.reconstructions,
+                enabled=mode != "watch",
             )
         except BaseException:
             self.server.stop()  # Don't leak the port on a failed construction.
@@ -393,6 +405,7 @@ class ViserApp:
         self.probe.update(snapshot, slow=slow)
         if slow:
             self.panel.sync(snapshot)
+            self.stratus.update()
             if self.notes is not None and self._notes is not None:
                 text = self._notes()
                 if self.notes.content != text:
