@@ -20,6 +20,15 @@
   count, scatterers and image grid it used. Target ≤ 10 s (issue 11). What is reused and what is
   skipped is in `app.stratus_sa.reconstruct`'s docstring.
 - realtime_factor: simulated time / wall time of a whole headless `stratus_line` run at 500 Hz.
+- realtime_factor_during_reconstruction (full runs only): the same headless `stratus_line`
+  steps, flat out, while `shared_jobs()`'s worker process (niced) reconstructs a recorded
+  `stratus_line` sweep, timed while the job runs (at most FLAT_OUT_WALL_S); `loop_during_
+  reconstruction` has the factor without the job from the same function (`alone`), its ratio,
+  the job's seconds (worker start included; a niced worker beside a flat-out loop is slow), and
+  the paced 500 Hz loop (`SimulationRunner`, real time)
+  before and during a reconstruction of its own live trace: each cycle's lateness (p50, p99,
+  max, in ms), the share of cycles that finished after their deadline, and simulated / wall
+  time. The live panel's "Reconstruct sweep" is that second case.
 """
 
 from __future__ import annotations
@@ -148,6 +157,130 @@ def bench_realtime(name: str) -> float:
     return session.duration / wall
 
 
+def _lateness(lateness: np.ndarray) -> dict[str, float]:
+    """Statistics of cycle lateness [s] (`SimulationRunner.cycle_lateness`), in ms."""
+    ms = np.asarray(lateness) * 1e3
+    return {
+        "p50_ms": float(np.median(ms)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "max_ms": float(np.max(ms)),
+        "late_share": float(np.mean(ms > 0.0)),
+        "cycles": int(ms.size),
+    }
+
+
+#: Wall time [s] of flat-out stepping timed while the worker reconstructs. A niced worker gets
+#: little CPU while this process runs flat out on the same cores, so the job then lasts much
+#: longer than its `reconstruction_s`: the stepping stops here and the job finishes alone.
+FLAT_OUT_WALL_S = 4.0
+
+
+def _wait(jobs: Any, job: int, states: tuple[str, ...], timeout: float = 300.0) -> Any:
+    deadline = time.monotonic() + timeout
+    while (status := jobs.status(job)).state not in states:
+        if time.monotonic() > deadline:
+            raise TimeoutError(f"reconstruction {job} still {status.state} after {timeout} s")
+        time.sleep(0.01)
+    return status
+
+
+def _flat_out_while(
+    session_name: str, running: Any, *, max_wall: float = FLAT_OUT_WALL_S
+) -> tuple[float, float]:
+    """(simulated s, wall s) of headless sessions stepped flat out in chunks while `running()`,
+    for at most `max_wall` [s] (a finished session is replaced by a fresh one, its loading not
+    timed)."""
+    session = Session.load(session_name)
+    chunk = 100  # cycles between two looks at the job (0.2 s simulated)
+    simulated = wall = 0.0
+    while running() and wall < max_wall:
+        if session.sim.time + chunk * session.sim.control_dt > session.duration:
+            session = Session.load(session_name)
+        t0 = time.perf_counter()
+        for _ in range(chunk):
+            session.step()
+        wall += time.perf_counter() - t0
+        simulated += chunk * session.sim.control_dt
+    return simulated, wall
+
+
+def bench_realtime_during_reconstruction(name: str = "stratus_line") -> dict[str, Any]:
+    """The 500 Hz loop while the shared worker reconstructs (see the module docstring)."""
+    from .runtime import SimulationRunner
+    from .stratus_sa.jobs import ReconstructionRequest, shared_jobs
+
+    session = Session.load(name)
+    t0 = time.perf_counter()
+    session.run()
+    alone = session.duration / (time.perf_counter() - t0)
+    request = ReconstructionRequest.from_trace(
+        session.recorder.array(),
+        session.recorder.columns,
+        stratus=session.exercise.stratus,
+        R_world_ideal=session.R_world_start,
+    )
+    jobs = shared_jobs()
+    # Flat out: headless steps while the worker reconstructs.
+    submitted = time.perf_counter()
+    job = jobs.submit(request)
+    _wait(jobs, job, ("running", "done", "failed"))
+    started = time.perf_counter()
+
+    def running() -> bool:
+        status = jobs.status(job)
+        return status is not None and status.state == "running"
+
+    simulated, wall = _flat_out_while(name, running)
+    status = _wait(jobs, job, ("done", "failed"))
+    finished = time.perf_counter()
+    if status.state == "failed":
+        raise RuntimeError(f"the benchmark's reconstruction failed: {status.error}")
+    during = simulated / wall if wall > 0 else float("nan")
+    # Paced: the real-time loop, before and while its own live trace is reconstructed.
+    runner = SimulationRunner(name)
+    runner.start()
+    try:
+        runner.wait_for(lambda s: s.time > session.duration - 0.5, timeout=60.0)
+        before = runner.latest
+        idle = runner.cycle_lateness()[-int(2.0 / session.sim.control_dt) :]  # the last 2 s
+        recorded = runner.recorded_trace()
+        live = jobs.submit(
+            ReconstructionRequest.from_trace(
+                recorded.trace,
+                recorded.columns,
+                stratus=dict(recorded.stratus or {}),
+                R_world_ideal=recorded.R_world_start,
+            )
+        )
+        t_live = time.perf_counter()
+        live_status = _wait(jobs, live, ("done", "failed"))
+        live_s = time.perf_counter() - t_live
+        after = runner.latest
+        busy = runner.cycle_lateness()[-(after.cycles - before.cycles) :]
+    finally:
+        runner.stop()
+    if live_status.state == "failed":
+        raise RuntimeError(f"the live reconstruction failed: {live_status.error}")
+    paced = (after.time - before.time) / (after.published - before.published)
+    return {
+        "realtime_factor_during_reconstruction": during,
+        "alone": alone,
+        "ratio": during / alone,
+        "exercise": name,
+        "poses": int(status.result["poses"]),
+        "job_s": finished - submitted,
+        "job_running_s": finished - started,
+        "timed_steps_s": wall,
+        "paced": {
+            "idle": _lateness(idle),
+            "during_reconstruction": _lateness(busy),
+            "simulated_per_wall_during": paced,
+            "reconstruction_s": live_s,
+            "poses": int(live_status.result["poses"]),
+        },
+    }
+
+
 def bench_stratus_reconstruction() -> dict[str, Any]:
     """Seconds to reconstruct the guided `stratus_line` sweep's whole 60 mm synthetic aperture."""
     # pymust loads only for this benchmark
@@ -192,6 +325,14 @@ def run_benchmarks(*, quick: bool = False) -> dict[str, Any]:
     result["bmode_300x200_ms"] = bench_bmode(repeats=30 if quick else 300)
     if not quick:
         result["stratus_reconstruction_s"] = bench_stratus_reconstruction()
+        loop = bench_realtime_during_reconstruction()
+        result["realtime_factor_during_reconstruction"] = loop.pop(
+            "realtime_factor_during_reconstruction"
+        )
+        loop["ratio_to_realtime_factor"] = (
+            result["realtime_factor_during_reconstruction"] / result["realtime_factor"]
+        )
+        result["loop_during_reconstruction"] = loop
         result["realtime_factor_by_exercise"] = {
             name: bench_realtime(name)
             for name in ("curve_follow", "rcm_pivot", "plane_guard", "free", "curved_sweep")
