@@ -140,6 +140,26 @@ class Recorder:
         self._array = data
         return data
 
+    def views(self) -> list[np.ndarray]:
+        """The kept rows as read-only views of the blocks, oldest first, copying nothing.
+
+        For another thread to join (``np.concatenate(views)`` is :meth:`array`): the recorder
+        never writes a stored row again, so the views stay valid while it records on. Taking
+        them costs microseconds; :meth:`array` joins the blocks here (milliseconds for 30k rows).
+        """
+        parts = [*self._blocks, self._block[: self._fill]]
+        excess = sum(len(part) for part in parts) - self.max_rows
+        views = []
+        for part in parts:
+            if excess >= len(part):
+                excess -= len(part)
+                continue
+            view = part[max(excess, 0) :].view()
+            excess = 0
+            view.flags.writeable = False
+            views.append(view)
+        return views
+
     def column(self, name: str) -> np.ndarray:
         return self.array()[:, self.columns.index(name)].copy()
 

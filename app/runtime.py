@@ -181,8 +181,7 @@ class RecordedTrace:
 
     Attributes:
         exercise: The exercise's name.
-        trace: The kept rows (`app.recording.Recorder.array`), read-only, oldest first; the
-            recorder never writes these rows again, so any thread may read them.
+        trace: The kept rows (`app.recording.Recorder.array`), a read-only copy, oldest first.
         columns: The trace's column names.
         stratus: The exercise's ``[stratus]`` table (None: the exercise has none).
         R_world_start: The probe orientation at the start (3, 3): the ideal sweep's.
@@ -474,23 +473,23 @@ class SimulationRunner:
     def recorded_trace(self) -> RecordedTrace:
         """The running session's trace so far (e.g. to reconstruct its STRATUS sweep).
 
-        The simulation thread only takes a view of the recorder's rows (joining its blocks when
-        there are several: about 1 ms for the 60 s kept); callers copy what they need.
+        The simulation thread only takes views of the recorder's blocks (microseconds); they are
+        joined here, on the caller's thread (milliseconds for the 60 s kept).
         """
 
-        def take() -> RecordedTrace:
-            session = self._session
-            stratus = session.exercise.stratus
-            return RecordedTrace(
-                exercise=session.exercise.name,
-                trace=session.recorder.array(),
-                columns=tuple(session.recorder.columns),
-                stratus=dict(stratus) if stratus else None,
-                R_world_start=_readonly(session.R_world_start.copy()),
-            )
+        def take() -> tuple[Session, list[np.ndarray]]:
+            return self._session, self._session.recorder.views()
 
-        result: RecordedTrace = self.call(take)
-        return result
+        session, views = self.call(take)
+        stratus = session.exercise.stratus  # (the exercise and its start pose never change)
+        trace = np.concatenate(views) if views else np.empty((0, len(session.recorder.columns)))
+        return RecordedTrace(
+            exercise=session.exercise.name,
+            trace=_readonly(trace),
+            columns=tuple(session.recorder.columns),
+            stratus=dict(stratus) if stratus else None,
+            R_world_start=_readonly(session.R_world_start.copy()),
+        )
 
     def reset(self) -> None:
         name = self._session.exercise.name

@@ -53,7 +53,8 @@ class LiveReconstructions:
     def __init__(self, runner: SimulationRunner, *, jobs: ReconstructionJobs | None = None) -> None:
         self.runner = runner
         self._jobs = jobs
-        self._lock = threading.Lock()
+        self._submitting = threading.Lock()  # one submit at a time
+        self._lock = threading.Lock()  # guards _ids only: readers never wait for a submit
         self._ids: list[int] = []  # submitted here, oldest first
 
     @property
@@ -87,10 +88,8 @@ class LiveReconstructions:
     def running(self) -> int | None:
         """The live job queued or running, if any."""
         with self._lock:
-            return self._running()
-
-    def _running(self) -> int | None:
-        for job in reversed(self._ids):
+            ids = list(self._ids)
+        for job in reversed(ids):
             status = self.jobs.status(job)
             if status is not None and status.state in ("queued", "running"):
                 return job
@@ -103,13 +102,14 @@ class LiveReconstructions:
             ReconstructionBusyError: A live reconstruction is queued or running (nothing queued).
             NoStratusError: The exercise has no ``[stratus]`` table.
         """
-        with self._lock:  # held while the trace comes over: a second click waits, then refuses
-            busy = self._running()
+        with self._submitting:  # a second click waits for the first's submit, then refuses
+            busy = self.running()
             if busy is not None:
                 raise ReconstructionBusyError(busy)
             job = self.jobs.submit(self.request(tracking_error_um=tracking_error_um, seed=seed))
-            self._ids.append(job)
-            del self._ids[:-KEEP_IDS]
+            with self._lock:
+                self._ids.append(job)
+                del self._ids[:-KEEP_IDS]
             return job
 
     def status(self, job: int) -> JobStatus | None:

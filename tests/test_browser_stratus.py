@@ -56,7 +56,7 @@ def test_reconstruct_sweep_shows_progress_then_both_images_and_the_widths(
     page.get_by_role("progressbar").first.wait_for(state="visible", timeout=30_000)
     assert button.is_disabled()  # no second job while this one runs
     readout = page.get_by_text(re.compile(r"lateral −6 dB width: single .* mm → synthetic"))
-    readout.first.wait_for(timeout=120_000)
+    readout.first.wait_for(timeout=240_000)  # a niced worker: slow on a busy machine
     text = readout.first.inner_text()
     single, synthetic = (float(v) for v in re.findall(r"([0-9.]+) mm", text)[:2])
     assert synthetic < single

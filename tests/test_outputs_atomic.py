@@ -184,6 +184,22 @@ def test_recorder_keeps_the_latest_rows_up_to_its_limit() -> None:
         Recorder([], max_rows=0)
 
 
+def test_recorder_views_join_to_its_array_and_stay_valid_as_it_records_on() -> None:
+    for n in (0, 5, 8192, 8193, 19_999, 20_000, 31_000):
+        recorder = Recorder([], max_rows=20_000)  # a ring over blocks of 8192 rows
+        width = len(recorder.columns)
+        for i in range(n):
+            recorder.append(tuple([float(i)] * width))
+        views = recorder.views()
+        joined = np.concatenate(views)
+        assert all(not view.flags.writeable for view in views)
+        np.testing.assert_array_equal(joined[:, 0], np.arange(max(n - 20_000, 0), n, dtype=float))
+        for _ in range(9000):  # blocks finish and drop: the views' rows stay as they were
+            recorder.append(tuple([-1.0] * width))
+        np.testing.assert_array_equal(np.concatenate(views), joined)
+        np.testing.assert_array_equal(recorder.array(), np.concatenate(recorder.views()))
+
+
 def test_session_summary_reports_dropped_rows() -> None:
     session = Session(Session.load("free").exercise, max_trace_rows=20)
     session.run(0.1)

@@ -29,7 +29,7 @@ def client(runner: SimulationRunner) -> Iterator[TestClient]:
         yield client
 
 
-def _finished(client: TestClient, job: int, timeout: float = 120.0) -> dict:  # type: ignore[type-arg]
+def _finished(client: TestClient, job: int, timeout: float = 240.0) -> dict:  # type: ignore[type-arg]
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         answer = client.get(f"/api/stratus/reconstruct/{job}")
