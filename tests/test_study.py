@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from hypothesis import given, settings
@@ -15,17 +16,20 @@ from app.cli import main
 from app.exercise import parse_override
 from app.study import (
     RESULTS_FILE,
+    Run,
     StudyError,
     is_wall_clock,
     load_study,
     parse_study,
     plot_results,
     read_rows,
+    run_one,
     run_study,
     toml_literal,
     unit_of,
     write_rows,
 )
+from app.study.runner import tracking_metrics
 
 SMALLEST = """\
 exercise = "stratus_line"
@@ -217,3 +221,31 @@ def test_cli_runs_resumes_and_plots(tmp_path, capsys):
     assert main(["study", str(tmp_path / "none.toml"), "--out", str(out)]) == 2
     assert "study file not found" in capsys.readouterr().err
     assert main(["study", "plot", str(tmp_path / "none.parquet"), "--out", str(out)]) == 2
+
+
+def test_tracking_metrics_measure_what_the_tip_gave_up():
+    rng = np.random.default_rng(0)
+    tip = rng.normal(size=(50, 3))
+    q = rng.normal(size=(50, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    same = tracking_metrics(tip, q, tip.copy(), -q)  # −q is the same rotation
+    assert same["tracking.position_m.max"] == 0.0 and same["tracking.rotation_rad.max"] < 1e-6
+    turned = np.tile([np.cos(0.05), 0.0, 0.0, np.sin(0.05)], (50, 1))
+    moved = tracking_metrics(tip, np.tile([1.0, 0, 0, 0], (50, 1)), tip + [0.0, 0.002, 0.0], turned)
+    assert moved["tracking.position_m.mean"] == pytest.approx(0.002)
+    assert moved["tracking.rotation_rad.max"] == pytest.approx(0.1)
+
+
+def test_corner_metrics_bin_the_curve_error_by_curvature():
+    """A curve_follow run: every sample lands in one curvature bin, and the error is largest on
+    average where the curve turns sharpest, as the paper reports (the max is the tube's 0.2 mm in
+    every bin: the hand pulls the tip to the tube's wall everywhere)."""
+    row = run_one(Run("curve_follow", (("operator.speed", 0.02),), 0, None))
+    assert row["status"] == "ok"
+    bins = [k for k in row if k.startswith("corner.tip_curve.") and k.endswith(".samples")]
+    assert len(bins) == 4 and sum(row[k] for k in bins) == row["steps"]
+    sharp = row["corner.tip_curve.kappa_100_1000.error_mean"]
+    straight = row["corner.tip_curve.kappa_0_10.error_mean"]
+    assert row["corner.tip_curve.kappa_100_1000.samples"] > 0
+    assert sharp > 1.2 * straight  # 0.196 against 0.134 mm measured
+    assert "corner.shaft_curve.kappa_0_10.samples" not in row  # the shaft's pose is not traced

@@ -2,9 +2,11 @@
 
     paths = plot_results(Path("out/results.parquet"), Path("out/figures"))
 
-One PNG per (metric, factor): the factor on x (log-scaled when its levels span ≥ 10×), the
-metric's mean over seeds with error bars of ± one standard deviation (0 for a single seed), one
-line per combination of the other factors (the legend; at most `MAX_LINES`, the rest pooled).
+One PNG per (metric, factor), and per tip curve fixture one of its error by local curvature
+(`plot_corners`, when the runs have `corner.*` columns). The factor on x (log-scaled when its
+levels span ≥ 10×), the metric's mean over seeds with error bars of ± one standard deviation
+(0 for a single seed), one line per combination of the other factors (the legend; at most
+`MAX_LINES`, the rest left out).
 Units come from the metric's name (`unit_of`): fixture errors in mm, times in µs, angles in
 degrees, forces in N. Only runs with status "ok" are drawn; the title says how many failed.
 """
@@ -142,6 +144,74 @@ def plot_results(path: Path, out_dir: Path, *, metrics: Sequence[str] | None = N
         ax.legend(fontsize=7)
         fig.tight_layout()
         file = out_dir / re.sub(r"[^A-Za-z0-9_.=-]+", "_", f"{metric}__vs__{factor}.png")
+        fig.savefig(file)
+        plt.close(fig)
+        paths.append(file)
+    return paths + plot_corners(path, out_dir) + plot_corners(path, out_dir, "error_max")
+
+
+_BIN_LABELS = {
+    "kappa_0_10": "R > 100 mm",
+    "kappa_10_100": "10–100 mm",
+    "kappa_100_1000": "1–10 mm",
+    "kappa_1000_up": "R < 1 mm",
+}
+
+
+def plot_corners(path: Path, out_dir: Path, statistic: str = "error_mean") -> list[Path]:
+    """Each tip curve's error against the local radius of curvature (the `corner.*` bins).
+
+    One figure per curve fixture and statistic ("error_mean" and "error_max" of each bin): x the
+    curvature bins, mean ± std over seeds; one panel per level of the last factor, one line per
+    combination of the others. [] without corner columns.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    factors = factor_columns(path)
+    ok = [row for row in read_rows(path) if row.get("status") == "ok"]
+    columns = sorted({k for row in ok for k in row if k.startswith("corner.")})
+    fixtures = sorted({c.split(".")[1] for c in columns})
+    paths: list[Path] = []
+    for fixture in fixtures:
+        bins = [b for b in _BIN_LABELS if f"corner.{fixture}.{b}.{statistic}" in columns]
+        panel_factor, line_factors = (factors[-1], factors[:-1]) if factors else (None, [])
+        panels: list[Any] = [None]
+        if panel_factor is not None:
+            panels = sorted({_key(row.get(panel_factor)) for row in ok}, key=str)
+        fig, axes = plt.subplots(
+            1, len(panels), figsize=(5.2 * len(panels), 4.2), dpi=100, sharey=True, squeeze=False
+        )
+        for ax, panel in zip(axes[0], panels, strict=True):
+            rows = [r for r in ok if panel_factor is None or _key(r.get(panel_factor)) == panel]
+            lines: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
+            for row in rows:
+                lines[tuple(_key(row.get(f)) for f in line_factors)].append(row)
+            for combo, members in sorted(lines.items(), key=lambda item: str(item[0])):
+                xs, mean, std = [], [], []
+                for i, b in enumerate(bins):
+                    values = [1e3 * float(r[f"corner.{fixture}.{b}.{statistic}"]) for r in members]
+                    values = [v for v in values if math.isfinite(v)]
+                    if values:
+                        xs.append(i)
+                        mean.append(float(np.mean(values)))
+                        std.append(float(np.std(values, ddof=1)) if len(values) > 1 else 0.0)
+                pairs = zip(line_factors, combo, strict=True)
+                name = ", ".join(f"{f} = {_label(v)}" for f, v in pairs)
+                ax.errorbar(xs, mean, yerr=std, marker="o", capsize=3, label=name or "all runs")
+            ax.set_xticks(range(len(bins)), [_BIN_LABELS[b] for b in bins])
+            ax.set_xlabel("local radius of curvature at the closest point")
+            title = f"{panel_factor} = {_label(panel)}" if panel_factor else fixture
+            ax.set_title(title, fontsize=9)
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=7)
+        what = "mean" if statistic == "error_mean" else "max"
+        axes[0][0].set_ylabel(f"{fixture} {what} error [mm] (mean ± std over seeds)")
+        fig.tight_layout()
+        file = out_dir / f"corners__{fixture}__{statistic}.png"
+        out_dir.mkdir(parents=True, exist_ok=True)
         fig.savefig(file)
         plt.close(fig)
         paths.append(file)

@@ -8,7 +8,9 @@
 per factor (named by its `--set` key), `status` ("ok" or "failed"), `error` (the exception, for a
 failed run), `run_wall_s` (wall time of the run, load included), and every number of the run's
 summary (`Session.summary`, flattened with dots: `fixtures.lateral_line.error.max` [m],
-`solve_time_us.p50` [µs], `realtime_factor`, …). A run is a pure function of its exercise,
+`solve_time_us.p50` [µs], `realtime_factor`, …), and two of the study's own: how far the tip
+stayed from the handle (`tracking.*`, what the fixtures and W took from the operator) and each
+tip curve's error by local curvature (`corner.*`). A run is a pure function of its exercise,
 factor values, seed and seconds, so the same seeds give the same rows on the pool and on Ray
 (wall-clock columns aside: `run_wall_s`, `wall_time_s`, `realtime_factor`, `*_time_us.*`).
 
@@ -21,7 +23,9 @@ study loses at most that much work. A failing run is a row with its error, never
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
+import math
 import multiprocessing
 import os
 import threading
@@ -32,6 +36,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
@@ -61,6 +66,61 @@ def flatten(tree: Any, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+#: Curvature bins [1/m] of the corner metrics: radius > 100 mm, 10–100 mm, 1–10 mm, < 1 mm.
+CURVATURE_BINS = (0.0, 10.0, 100.0, 1000.0, math.inf)
+
+
+def _bin_name(lo: float, hi: float) -> str:
+    return f"kappa_{lo:g}_{hi:g}".replace("inf", "up")
+
+
+def tracking_metrics(
+    tip: np.ndarray, tip_wxyz: np.ndarray, handle: np.ndarray, handle_wxyz: np.ndarray
+) -> dict[str, float]:
+    """How far the tip stayed from the operator's handle: what the fixtures (and W) took.
+
+    Returns `tracking.position_m.{mean,max}` and `tracking.rotation_rad.{mean,max}`.
+    """
+    distance = np.linalg.norm(tip - handle, axis=1)
+    dot = np.abs(np.einsum("ij,ij->i", tip_wxyz, handle_wxyz))
+    angle = 2.0 * np.arccos(np.clip(dot, 0.0, 1.0))
+    return {
+        "tracking.position_m.mean": float(distance.mean()),
+        "tracking.position_m.max": float(distance.max()),
+        "tracking.rotation_rad.mean": float(angle.mean()),
+        "tracking.rotation_rad.max": float(angle.max()),
+    }
+
+
+def corner_metrics(session: Any) -> dict[str, float]:
+    """Each tip curve fixture's error by the curve's local curvature at the closest point.
+
+    `corner.<fixture>.<bin>.error_max` and `.error_mean` [m] and `.samples`, bins
+    `CURVATURE_BINS` [1/m]: the paper's question of whether the error sits at the sharp turns,
+    asked of every run.
+    """
+    from app.fixtures import CurveFixture
+
+    rec = session.recorder
+    tip = np.column_stack([rec.column("tip_x"), rec.column("tip_y"), rec.column("tip_z")])
+    out: dict[str, float] = {}
+    for fixture in session.fixtures:
+        if not isinstance(fixture, CurveFixture) or fixture.frame != "probe_tip":
+            continue
+        u = np.array([fixture.closest(p)[0] for p in tip])
+        d1, d2 = fixture.spline(u, nu=1), fixture.spline(u, nu=2)
+        speed = np.maximum(np.linalg.norm(d1, axis=1), 1e-12)
+        kappa = np.linalg.norm(np.cross(d1, d2), axis=1) / speed**3
+        error = rec.column(f"{fixture.name}_error")
+        for lo, hi in itertools.pairwise(CURVATURE_BINS):
+            inside = (kappa >= lo) & (kappa < hi)
+            key = f"corner.{fixture.name}.{_bin_name(lo, hi)}"
+            out[f"{key}.samples"] = int(inside.sum())
+            out[f"{key}.error_max"] = float(error[inside].max()) if inside.any() else math.nan
+            out[f"{key}.error_mean"] = float(error[inside].mean()) if inside.any() else math.nan
+    return out
+
+
 def run_one(run: Run) -> dict[str, Any]:
     """Run one study run headless and return its row (never raises on the run's own failure)."""
     from app.session import Session
@@ -76,9 +136,18 @@ def run_one(run: Run) -> dict[str, Any]:
     try:
         session = Session.load(run.exercise, overrides=run.overrides, seed=run.seed)
         seconds = session.duration if run.seconds is None else run.seconds
-        session.recorder.reserve(int(round(seconds / session.sim.control_dt)))
-        session.run(seconds)
+        steps = int(round(seconds / session.sim.control_dt))
+        session.recorder.reserve(steps)
+        handle, handle_wxyz = np.empty((steps, 3)), np.empty((steps, 4))
+        for k in range(steps):
+            session.step()
+            handle[k], handle_wxyz[k] = session.handle.position, session.handle.wxyz
         summary = session.summary()
+        rec = session.recorder
+        tip = np.column_stack([rec.column(c) for c in ("tip_x", "tip_y", "tip_z")])
+        tip_wxyz = np.column_stack([rec.column(c) for c in ("qw", "qx", "qy", "qz")])
+        summary.update(tracking_metrics(tip, tip_wxyz, handle, handle_wxyz))
+        summary.update(corner_metrics(session))
     except Exception as error:  # recorded in the row: one bad run never ends the study
         last = traceback.extract_tb(error.__traceback__)[-1]
         row.update(
