@@ -5,6 +5,13 @@ scripted hand drives it until a client takes the handle) runs with an `AttemptRe
 samples, written off the loop). Finishing it scores it from what was stored. Where it runs is
 the `AttemptHost`'s business (`server.stations`): in `scanguide serve`, a station process per
 attempt with the trainee's own 3-D view (``view_url``); one attempt per trainee at a time.
+
+A STRATUS attempt's image terms (`app.training.images`) are reconstructed here, never next to the
+simulation: a station (or the server's own simulation thread) finishes the attempt with them
+*pending*, and this router hands them to an `ImageScorer`, which runs the reconstruction in the
+server's one reconstruction worker process (`app.stratus_sa.jobs.shared_jobs`) and rescores the
+attempt when it is done. The report shows them pending (and reloads itself) until then; a
+report of an attempt still pending with nothing under way (the server restarted) queues it.
 """
 
 from __future__ import annotations
@@ -16,7 +23,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi import Path as FastAPIPath
-from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.errors import UnknownNameError
@@ -30,6 +37,7 @@ from app.training.errors import (
     UnknownAttemptError,
     UnknownTraineeError,
 )
+from app.training.images import ImageScorer
 from app.training.report import ReportError, report_html
 from app.training.store import Attempt, Trainee, TrainingStore
 
@@ -127,6 +135,18 @@ class SamplesOut(BaseModel):
     )
 
 
+class ImageOut(BaseModel):
+    """A STRATUS attempt's synthetic-aperture image: its state and measures."""
+
+    state: str = Field(description="pending | done | failed")
+    progress: float | None = Field(description="0-1 while reconstructed here; else null")
+    measures: dict[str, Any] = Field(
+        description="width gains, ratios against the ideal sweep, widths in mm, peaks"
+    )
+    error: str | None = Field(description="why there is no image (failed)")
+    images: list[str] = Field(description="PNG names: GET .../image/{name}.png")
+
+
 class DifferenceOut(BaseModel):
     """One measure compared: unguided − guided over the pairs."""
 
@@ -194,10 +214,21 @@ def _unavailable(exc: Exception) -> HTTPException:
     return HTTPException(status_code=503, detail=str(exc))
 
 
-def training_router(attempts: AttemptHost, store: TrainingStore, replays: ReplayPool) -> APIRouter:
-    """Routes over where attempts run, the open training store and where replays run."""
+def training_router(
+    attempts: AttemptHost,
+    store: TrainingStore,
+    replays: ReplayPool,
+    *,
+    images: ImageScorer | None = None,
+) -> APIRouter:
+    """Routes over where attempts run, the open training store and where replays run.
+
+    ``images`` completes STRATUS attempts' image terms (default: an `ImageScorer` on the
+    process's shared reconstruction worker, started on the first such attempt).
+    """
     router = APIRouter()
     plan = load_plan(PLAN)
+    scorer = ImageScorer(store) if images is None else images
 
     @router.post("/api/trainees", status_code=201, responses=COMMAND_RESPONSES)
     def add_trainee(body: TraineeRequest) -> TraineeOut:
@@ -278,15 +309,58 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
         "/api/attempts/{attempt_id}/finish", responses=error_responses(404, 409, 413, 415, 503)
     )
     def finish_attempt(attempt_id: RecordId) -> AttemptOut:
-        """Stop recording, score the attempt from its samples and mark it finished."""
+        """Stop recording, score the attempt from its samples and mark it finished.
+
+        A STRATUS attempt's image terms are pending in the reply (``score.pending``): they are
+        reconstructed in a worker process and the attempt rescored (``GET .../image``)."""
         try:
-            return _attempt(attempts.finish(attempt_id))
+            finished = attempts.finish(attempt_id)
         except UnknownAttemptError as exc:
             raise not_found(exc) from None
         except (AttemptConflictError, AttemptEndedError) as exc:
             raise _conflict(exc) from None
         except StationError as exc:
             raise _unavailable(exc) from None
+        scorer.submit(attempt_id)  # nothing unless its image is pending
+        return _attempt(finished)
+
+    @router.get("/api/attempts/{attempt_id}/image", responses=error_responses(404))
+    def attempt_image(attempt_id: RecordId) -> ImageOut:
+        """A STRATUS attempt's synthetic-aperture image: pending (with progress), done (its
+        measures) or failed (why); 404 for an attempt without one."""
+        try:
+            record = store.attempt_image(attempt_id)
+        except UnknownAttemptError as exc:
+            raise not_found(exc) from None
+        if record is None:
+            raise HTTPException(404, f"attempt {attempt_id} has no synthetic-aperture image")
+        if record.state == "pending":
+            scorer.submit(attempt_id)
+        return ImageOut(
+            state=record.state,
+            progress=scorer.progress(attempt_id),
+            measures=record.measures,
+            error=record.error,
+            images=sorted(record.images),
+        )
+
+    @router.get(
+        "/api/attempts/{attempt_id}/image/{name}.png",
+        response_class=Response,
+        responses={200: {"content": {"image/png": {}}}, **error_responses(404)},
+    )
+    def attempt_image_png(
+        attempt_id: RecordId, name: Annotated[str, FastAPIPath(pattern="^(single|synthetic)$")]
+    ) -> Response:
+        """The single-pose or synthetic-aperture image of a STRATUS attempt (PNG, mm axes)."""
+        try:
+            record = store.attempt_image(attempt_id)
+        except UnknownAttemptError as exc:
+            raise not_found(exc) from None
+        png = None if record is None else record.images.get(name)
+        if png is None:
+            raise HTTPException(404, f"attempt {attempt_id} has no {name} image (yet)")
+        return Response(png, media_type="image/png")
 
     @router.get("/api/live")
     def live_attempts(request: Request) -> list[LiveAttemptOut]:
@@ -401,9 +475,13 @@ def training_router(attempts: AttemptHost, store: TrainingStore, replays: Replay
 
     @router.get("/attempts/{attempt_id}", response_class=HTMLResponse, responses=_REPORT_PAGE)
     def attempt_page(attempt_id: RecordId) -> HTMLResponse:
-        """An attempt's report: score breakdown, error, force and path plots, B-mode frames."""
+        """An attempt's report: score breakdown, error, force and path plots, B-mode frames,
+        and a STRATUS attempt's single-pose and synthetic-aperture images."""
         try:
-            return HTMLResponse(report_html(report_data(store, attempt_id)))
+            data = report_data(store, attempt_id)
+            if data.image is not None and data.image.state == "pending":
+                scorer.submit(attempt_id)  # e.g. finished before a restart: queue it now
+            return HTMLResponse(report_html(data))
         except UnknownAttemptError as exc:
             return page_not_found(exc)
         except ReportError as exc:  # e.g. finished right after it started: nothing to draw

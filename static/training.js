@@ -77,6 +77,8 @@ function showFrame(here) {
   $("view-away").hidden = here;
 }
 
+let relist = null; // the next look at attempts whose image terms are pending
+
 async function listAttempts() {
   const mine = await call("GET", `/api/trainees/${trainee.id}/attempts`);
   $("done").hidden = mine.length === 0;
@@ -90,9 +92,16 @@ async function listAttempts() {
     const mode = a.guided ? "guided" : "unguided";
     const step = a.parameters.step ? `, step ${a.parameters.step}` : "";
     link.textContent = `attempt ${a.id}: ${a.exercise}, ${mode}${step}: ${total}`;
+    if (a.score && a.score.pending) {
+      // A STRATUS attempt's image terms: reconstructed in the server's worker, then rescored.
+      link.title = "image terms pending: the synthetic aperture is being reconstructed";
+      link.dataset.pending = "image";
+    }
     item.append(link);
     return item;
   }));
+  clearTimeout(relist);
+  if (mine.some((a) => a.score && a.score.pending)) relist = setTimeout(listAttempts, 3000);
 }
 
 $("name-form").addEventListener("submit", async (event) => {

@@ -254,7 +254,9 @@ def test_real_closed_loop_guided_beats_unguided() -> None:
     guided = score_session(_run([]), plan)
     off = [f"fixtures.{n}.enabled=false" for n in ("lateral_line", "beam_axis", "skin")]
     unguided = score_session(_run(off), plan)
-    assert guided.total >= 95.0
+    # A live session's image terms are pending (app/training/images.py): 20 points not yet in.
+    assert guided.pending and unguided.pending
+    assert guided.total >= 75.0
     assert guided.term("path_mean").raw < 0.3e-3
     assert guided.term("coverage").raw == pytest.approx(1.0)
     assert unguided.term("path_mean").raw > 5 * guided.term("path_mean").raw

@@ -109,17 +109,18 @@ def test_migrations_are_applied_once(tmp_path: Path):
 
 def test_a_new_migration_runs_once_and_a_failing_one_rolls_back(tmp_path: Path):
     conn = sqlite3.connect(tmp_path / "m.db", isolation_level=None)
-    assert apply_migrations(conn) == [1]
-    extra = (*MIGRATIONS, Migration(2, "notes", ("CREATE TABLE notes (x TEXT)",)))
-    assert apply_migrations(conn, extra) == [2]
+    assert apply_migrations(conn) == [m.version for m in MIGRATIONS]
+    notes = LATEST_VERSION + 1
+    extra = (*MIGRATIONS, Migration(notes, "notes", ("CREATE TABLE notes (x TEXT)",)))
+    assert apply_migrations(conn, extra) == [notes]
     assert apply_migrations(conn, extra) == []
     broken = (
         *extra,
-        Migration(3, "broken", ("CREATE TABLE half (x)", "CREATE TABLE notes (y)")),
+        Migration(notes + 1, "broken", ("CREATE TABLE half (x)", "CREATE TABLE notes (y)")),
     )
     with pytest.raises(sqlite3.OperationalError):
         apply_migrations(conn, broken)
-    assert conn.execute("SELECT MAX(version) FROM schema_version").fetchone()[0] == 2
+    assert conn.execute("SELECT MAX(version) FROM schema_version").fetchone()[0] == notes
     tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
     assert "half" not in tables  # the whole migration rolled back
     conn.close()

@@ -5,20 +5,25 @@ on the simulation thread, a live one: `after_step()` after every control step co
 append every tenth step at 500 Hz (the writer thread does the disk work).
 
 An unguided attempt has every fixture off: they still define the plan it is scored against.
+
+A STRATUS exercise's attempt is scored on its synthetic-aperture image too (`app.training.images`):
+`AttemptRecording.finish` reconstructs it at once where no simulation runs alongside, and
+otherwise leaves the image terms pending for the server's worker process.
 """
 
 from __future__ import annotations
 
 import logging
+import threading
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, Literal
 
 from app.alarms import disabled_fixture_errors
 from app.exercise import Exercise, load_exercise
 from app.session import Session
 
 from .errors import UnknownTraineeError
-from .report import ReportData, Term, bmode_frames
+from .report import ImageSection, ReportData, Term, bmode_frames
 from .sample_writer import SampleRow, SampleWriter
 from .scoring import AttemptTrace, Score, exercise_plan, score_attempt
 from .store import Attempt, TrainingStore, exercise_parameters
@@ -95,11 +100,14 @@ class AttemptRecording:
         )
         self._every = max(1, round(1.0 / (SAMPLE_RATE * session.sim.control_dt)))
         self._steps = 0
+        self._stepper: threading.Thread | None = None  # the thread that steps the session
         self.t0 = session.sim.time  # [s]: the samples' t counts from here
         self._writer = SampleWriter(store, self.attempt.id)
 
     def after_step(self) -> None:
         """Call after each control step: every ``1/SAMPLE_RATE`` s a sample is queued."""
+        if self._stepper is None:
+            self._stepper = threading.current_thread()
         self._steps += 1
         if self._steps % self._every == 0:
             state = self.session.state_view()
@@ -119,16 +127,47 @@ class AttemptRecording:
         """Record an event (a fixture toggled, a parameter changed, …) at the current time."""
         self._writer.put_event(self.session.sim.time - self.t0, kind, detail)
 
-    def finish(self) -> Attempt:
+    def finish(self, *, image: Literal["auto", "here", "later"] = "auto") -> Attempt:
         """Flush every sample, score the attempt from them and mark it finished (with no
-        score if it is too short to score: a finish right after the start)."""
+        score if it is too short to score: a finish right after the start).
+
+        Args:
+            image: For a STRATUS exercise, where its synthetic aperture is reconstructed:
+                "here" (now, in this thread: seconds), "later" (the image terms stay pending
+                for `app.training.images.ImageScorer`), or "auto": "here" unless another
+                thread, still alive, stepped the session (a simulation thread: a
+                reconstruction here would hold the GIL against it).
+        """
         self._writer.close()
+        exercise = self.session.exercise
+        attempt_id = self.attempt.id
+        imaging = bool(exercise.stratus)
+        if imaging:
+            self.store.set_attempt_image(attempt_id, "pending")
         try:
-            score = score_stored_attempt(self.store, self.attempt.id, self.session.exercise)
+            score = score_stored_attempt(self.store, attempt_id, exercise)
         except ScoringError as exc:
-            log.info("attempt %d finished unscored: %s", self.attempt.id, exc)
-            return self.store.finish_attempt(self.attempt.id, score=None)
-        return self.store.finish_attempt(self.attempt.id, score=score.as_dict())
+            log.info("attempt %d finished unscored: %s", attempt_id, exc)
+            if imaging:
+                self.store.set_attempt_image(
+                    attempt_id, "failed", measures={"state": "failed"}, error=f"not scored: {exc}"
+                )
+            return self.store.finish_attempt(attempt_id, score=None)
+        finished = self.store.finish_attempt(attempt_id, score=score.as_dict())
+        if imaging and self._image_here(image):
+            from .images import complete_image
+
+            complete_image(self.store, attempt_id, exercise)
+            finished = self.store.attempt(attempt_id)
+        return finished
+
+    def _image_here(self, mode: str) -> bool:
+        if mode not in ("auto", "here", "later"):
+            raise ValueError(f"image must be 'auto', 'here' or 'later', got {mode!r}")
+        if mode != "auto":
+            return mode == "here"
+        stepper = self._stepper
+        return stepper is None or stepper is threading.current_thread() or not stepper.is_alive()
 
     def abort(self) -> Attempt:
         """Flush every sample and mark the attempt aborted (e.g. Ctrl-C)."""
@@ -173,7 +212,7 @@ def report_data(store: TrainingStore, attempt_id: int, *, frames: int = 4) -> Re
             name=term["name"],
             points=float(term["points"]),
             maximum=float(term["max_points"]),
-            detail=f"{term['raw']:.4g} {term['unit']}".strip(),
+            detail=_detail(term),
         )
         for term in (score or {}).get("terms", [])
     ]
@@ -194,6 +233,56 @@ def report_data(store: TrainingStore, attempt_id: int, *, frames: int = 4) -> Re
             ("seed", str(attempt.seed)),
             ("samples", f"{samples.t.size} over {float(samples.t[-1] - samples.t[0]):.1f} s"),
         ],
+        image=_image_section(store, attempt) if exercise.stratus else None,
+    )
+
+
+def _detail(term: Mapping[str, Any]) -> str:
+    """A breakdown line's measured value (an image term without one: why)."""
+    raw = term.get("raw")
+    if raw is None:
+        return str(term.get("note") or "no value")
+    return f"{raw:.4g} {term['unit']}".strip()
+
+
+def _image_section(store: TrainingStore, attempt: Attempt) -> ImageSection:
+    """The report's synthetic-aperture section from the attempt's image record."""
+    record = store.attempt_image(attempt.id)
+    if record is None:
+        if attempt.outcome == "running":
+            why = "the attempt is still running"
+        elif attempt.outcome == "finished":
+            why = "the attempt was scored before its image was"
+        else:
+            why = f"the attempt was {attempt.outcome}, not finished"
+        return ImageSection(state="none", error=why)
+    m = record.measures
+    if record.state != "done":
+        return ImageSection(state=record.state, error=record.error)
+
+    def mm(side: str, key: str) -> str:
+        value = (m.get(side) or {}).get(key)
+        return "—" if value is None else f"{value:.3f} mm"
+
+    def number(key: str, fmt: str = ".3f") -> str:
+        value = m.get(key)
+        return "—" if value is None else format(value, fmt)
+
+    rows = [
+        ("lateral −6 dB width, single pose", mm("single", "fwhm_lateral_mm")),
+        ("lateral −6 dB width, synthetic aperture", mm("synthetic", "fwhm_lateral_mm")),
+        ("axial −6 dB width, synthetic aperture", mm("synthetic", "fwhm_axial_mm")),
+        ("width gain (single / synthetic)", number("width_gain", ".2f")),
+        ("ideal sweep's width gain", number("ideal_width_gain", ".2f")),
+        ("width gain over the ideal's", number("width_gain_ratio")),
+        ("wire peak over the ideal sweep's", number("peak_ratio")),
+        ("poses summed (ideal sweep)", f"{m.get('poses')} ({m.get('ideal_poses')})"),
+    ]
+    return ImageSection(
+        state="done",
+        single_png=record.images.get("single"),
+        synthetic_png=record.images.get("synthetic"),
+        rows=rows,
     )
 
 

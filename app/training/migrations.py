@@ -1,6 +1,6 @@
 """Numbered schema migrations of the training store, applied in order, one transaction each.
 
-Why this and not alembic: the store is one SQLite file with four tables. A `schema_version`
+Why this and not alembic: the store is one SQLite file with a handful of tables. A `schema_version`
 table and an ordered tuple of SQL steps give the same guarantees alembic would at this size
 (each migration applied exactly once, atomically, in order; a newer file refused by older code)
 without a dependency, an `env.py`, or a versions folder. SQLite's DDL is transactional, so a
@@ -92,6 +92,33 @@ MIGRATIONS: tuple[Migration, ...] = (
             )
             """,
             "CREATE INDEX events_by_attempt ON events (attempt_id, id)",
+        ),
+    ),
+    Migration(
+        2,
+        "attempt_images (an attempt's synthetic-aperture images and measures), image_references",
+        (
+            """
+            CREATE TABLE attempt_images (
+                attempt_id INTEGER PRIMARY KEY REFERENCES attempts (id) ON DELETE CASCADE,
+                state TEXT NOT NULL CHECK (state IN ('pending', 'done', 'failed')),
+                measures TEXT NOT NULL,
+                single_png BLOB,
+                synthetic_png BLOB,
+                error TEXT,
+                updated REAL NOT NULL
+            )
+            """,
+            """
+            CREATE TABLE image_references (
+                key TEXT PRIMARY KEY,
+                exercise TEXT NOT NULL,
+                result TEXT NOT NULL,
+                single_png BLOB NOT NULL,
+                synthetic_png BLOB NOT NULL,
+                created REAL NOT NULL
+            )
+            """,
         ),
     ),
 )

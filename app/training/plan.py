@@ -166,6 +166,8 @@ class ExercisePlan:
         planned_time: Time [s] the nominal route needs to complete the plan.
         start: Samples before ``t[0] + start`` [s] are not scored (``[stratus].start``).
         contact: Whether the exercise plans contact (it has a ``[force]`` table).
+        imaging: Whether the attempt's synthetic aperture is scored too (a ``[stratus]`` table:
+            `app.training.images`).
     """
 
     exercise: str
@@ -174,6 +176,7 @@ class ExercisePlan:
     planned_time: float
     start: float = 0.0
     contact: bool = False
+    imaging: bool = False
 
 
 def _tip_start_pose(exercise: Exercise) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -302,4 +305,5 @@ def exercise_plan(exercise: Exercise, *, route_rate: float = 100.0) -> ExerciseP
         planned_time=max(planned_time, 1.0 / route_rate),
         start=float(exercise.stratus.get("start", 0.0)),
         contact=bool(exercise.force),
+        imaging=bool(exercise.stratus),
     )

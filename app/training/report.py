@@ -7,7 +7,11 @@ state, so reports can be made on any thread) and a strip of B-mode frames:
 - contact force against time, with the comfortable 2–15 N band and the 20 N warning line;
 - the tip's path seen from above, against the planned path;
 - the score breakdown, points against the maximum of each term;
-- B-mode frames re-synthesised (app/ultrasound) at a few poses of the sweep.
+- B-mode frames re-synthesised (app/ultrasound) at a few poses of the sweep;
+- for a STRATUS exercise, the single-pose and synthetic-aperture images of the wire side by
+  side, with their widths and the image terms' ratios (`app.training.images`), or "pending"
+  while they are reconstructed (reload the page to see them: it never reloads itself, so that
+  nothing moves under a reader or a browser test).
 
 The page embeds every image as a ``data:`` URI: it needs nothing from any server (no CDN), so it
 can be served as is, saved, or mailed.
@@ -65,6 +69,25 @@ class BModeFrame:
 
 
 @dataclass(frozen=True)
+class ImageSection:
+    """The synthetic-aperture part of a STRATUS attempt's report.
+
+    Attributes:
+        state: "pending", "done", "failed" or "none" (no record: not finished, or scored
+            before the image terms existed).
+        single_png, synthetic_png: The images (done).
+        rows: (label, value) lines of numbers (done).
+        error: Why there is no image (failed).
+    """
+
+    state: str
+    single_png: bytes | None = None
+    synthetic_png: bytes | None = None
+    rows: Sequence[tuple[str, str]] = ()
+    error: str | None = None
+
+
+@dataclass(frozen=True)
 class ReportData:
     """Everything one report shows (SI units: s, m, N).
 
@@ -80,6 +103,7 @@ class ReportData:
         breakdown: The score's terms.
         frames: B-mode frames along the sweep.
         facts: Extra lines for the header (label, value), e.g. ("seed", "0").
+        image: The synthetic-aperture section (STRATUS exercises), or None.
     """
 
     title: str
@@ -93,6 +117,7 @@ class ReportData:
     breakdown: Sequence[Term] = ()
     frames: Sequence[BModeFrame] = ()
     facts: Sequence[tuple[str, str]] = field(default_factory=tuple)
+    image: ImageSection | None = None
 
     def __post_init__(self) -> None:
         n = np.asarray(self.t).shape[0] if np.ndim(self.t) == 1 else -1
@@ -384,7 +409,40 @@ td.num { text-align: right; font-variant-numeric: tabular-nums; }
 .frames { display: flex; gap: 0.75rem; flex-wrap: wrap; }
 .frames figure { margin: 0; }
 .frames img { width: 12rem; image-rendering: pixelated; }
+.sa { display: flex; gap: 1rem; flex-wrap: wrap; }
+.sa figure { margin: 0; }
+.sa img { width: 25rem; max-width: 100%; }
 """
+
+
+def _image_html(image: ImageSection | None) -> str:
+    """The synthetic-aperture section: the two images side by side and their numbers."""
+    if image is None:
+        return ""
+    head = "<h2>Synthetic-aperture image of the wire</h2>"
+    if image.state == "pending":
+        return head + (
+            '<p class="pending">Pending: the sweep is being reconstructed (pymust channel data, '
+            "synthetic-aperture delay-and-sum); the image terms count 0 until it is done, "
+            "seconds from now: reload the page to see them.</p>"
+        )
+    if image.state != "done":
+        why = html.escape(image.error or "the reconstruction failed")
+        scored = " The image terms score 0." if image.state == "failed" else ""
+        return head + f'<p class="failed">No image: {why}.{scored}</p>'
+    figures_html = "".join(
+        f"<figure>{_img(png, alt)}<figcaption>{html.escape(alt)}</figcaption></figure>"
+        for png, alt in (
+            (image.single_png, "single pose"),
+            (image.synthetic_png, "synthetic aperture"),
+        )
+        if png is not None
+    )
+    rows = "".join(
+        f"<tr><td>{html.escape(k)}</td><td class=num>{html.escape(v)}</td></tr>"
+        for k, v in image.rows
+    )
+    return head + f'<div class="sa">{figures_html}</div><table>{rows}</table>'
 
 
 def report_html(data: ReportData) -> str:
@@ -399,6 +457,9 @@ def report_html(data: ReportData) -> str:
         for term in data.breakdown
     )
     score = "not scored" if data.score is None else f"{data.score:.1f} / 100"
+    pending = data.image is not None and data.image.state == "pending"
+    if pending and data.score is not None:
+        score += " (image terms pending)"
     frames = (
         "".join(
             f"<figure>{_img(bmode_png(f), f'B-mode at {f.t:.1f} s')}"
@@ -426,6 +487,7 @@ def report_html(data: ReportData) -> str:
 </div>
 <h2>B-mode along the sweep</h2>
 <div class="frames">{frames}</div>
+{_image_html(data.image)}
 </body></html>
 """
 

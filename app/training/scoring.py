@@ -38,12 +38,43 @@ exercise's ``[stratus].start``, 0 s without one):
     coverage          share of the planned length within 1 mm        ≥ 0.95    ≤ 0.5     20
     force_over_limit  time above 20 N [s]: a step penalty            0 s       > 0 s     −25
 
+STRATUS exercises (a ``[stratus]`` table) add two image terms (:func:`image_terms`), measured on
+the synthetic-aperture reconstruction of the attempt's recorded poses against that of the
+*ideal* sweep, the plan's line at the planned orientation (`app.training.images`):
+
+    image_width_gain  lateral −6 dB width gain (single / synthetic)  ≥ 0.95    ≤ 0.55    10
+                      over the ideal sweep's gain
+    image_peak        synthetic wire peak over the ideal sweep's     ≥ 0.89    ≤ 0.5     10
+
+Measured (seed 0, L11-5v, poses every 0.3 mm within 9.6 mm of the wire; ideal: stratus_line
+gain 2.91 (0.63 → 0.216 mm), stratus_force 2.72 (0.55 → 0.200 mm)):
+
+    attempt                    stratus_line width, peak      stratus_force width, peak
+    guided                     0.988, 1.05                   1.003, 0.99
+    freehand (fixtures off,    0.694, 0.80  (0.315 mm)       0.870, 0.76  (0.231 mm)
+      app.operators.freehand_operator: tremor, drift, 1.8–2.3° rms wander)
+    scripted hand, unguided    1.04, 1.67                    1.21, 1.54
+
+Full marks within 5 % of the ideal gain and within 1 dB of its peak (ultrasound.md: λ/26 of
+unknown error costs 1 dB); zero at 6 dB of peak (0.5) and at the gain at which the synthetic
+width is no longer ≤ 0.6× the single pose's (the issue's validation bound: 1.67 / 2.91 ≈ 0.57,
+rounded to 0.55). The scripted hand's pushes are translations the tracking knows, along the wire
+(elevation): they cost the image nothing (more path, more poses, a higher peak) and are charged
+by the path terms instead. What the image terms charge is rotation and drift: the freehand hand.
+While the reconstruction runs (a server does it in a worker process) the image terms are
+*pending* and earn nothing; a reconstruction that fails (the sweep never reached the wire) scores
+them 0 with its reason.
+
 Points = weight × clip((raw − zero)/(full − zero), 0, 1) (linear); the penalty subtracts its
 weight as soon as its raw value exceeds 0. Total = clip(Σ points, 0, 100); the positive weights
 sum to 100. Per exercise (:data:`EXERCISE_WEIGHTS`) only the weights change:
 
-- stratus_force: none (a contact sweep: every term applies).
-- stratus_line, curve_follow, lkt2005_curve, plane_guard: force_band 0, path_mean 25, coverage 25
+- stratus_force: path_mean 10, coverage 10, image_width_gain 10, image_peak 10 (a contact
+  sweep: every term applies; the image terms take 10 each from the path mean and the coverage,
+  whose loss they also see: missed poses near the wire lower the peak and shorten the aperture).
+- stratus_line: force_band 0, path_mean 15, coverage 15, image_width_gain 10, image_peak 10 (no
+  contact; the image terms as in stratus_force).
+- curve_follow, lkt2005_curve, plane_guard: force_band 0, path_mean 25, coverage 25
   (no contact is planned: the tip stays above the skin).
 - free: force_band 0, orientation 0, path_mean 30, coverage 30 (no contact, and the hand's
   script turns the probe 0.2 rad).
@@ -56,16 +87,16 @@ sum to 100. Per exercise (:data:`EXERCISE_WEIGHTS`) only the weights change:
 
 An exercise not listed gets the default if it has a ``[force]`` table, else the no-contact row.
 
-The rubric is open: :func:`register_term` adds a measure to :data:`TERM_MEASURES` (a later issue
-adds synthetic-aperture image quality for STRATUS exercises) and a :class:`Term` with its weight
-and thresholds goes into the list a rubric is made of.
+The rubric is open: :func:`register_term` adds a measure to :data:`TERM_MEASURES` and a
+:class:`Term` with its weight and thresholds goes into the list a rubric is made of. The image
+terms read the attempt's image measures (``score_attempt(..., image=...)``; :data:`IMAGE_TERMS`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Literal
 
@@ -86,6 +117,7 @@ __all__ = [
     "COMPLETE_SHARE",
     "COVERAGE_TOLERANCE_M",
     "EXERCISE_WEIGHTS",
+    "IMAGE_TERMS",
     "FORCE_BAND_N",
     "FORCE_LIMIT_N",
     "TERM_MEASURES",
@@ -98,6 +130,7 @@ __all__ = [
     "TermScore",
     "default_terms",
     "exercise_plan",
+    "image_terms",
     "register_term",
     "rubric_for",
     "score_attempt",
@@ -277,12 +310,41 @@ def default_terms(plan: ExercisePlan | None = None) -> list[Term]:
     ]
 
 
+#: Image terms → the key of the image measures they read (`app.training.images`).
+IMAGE_TERMS: dict[str, str] = {
+    "image_width_gain": "width_gain_ratio",
+    "image_peak": "peak_ratio",
+}
+
+
+def image_terms() -> list[Term]:
+    """The image terms of a STRATUS exercise (see the module docstring for the thresholds)."""
+    return [
+        Term(
+            "image_width_gain",
+            10,
+            0.95,
+            0.55,
+            "ratio",
+            description="lateral width gain of the synthetic aperture over the ideal sweep's",
+        ),
+        Term(
+            "image_peak",
+            10,
+            0.89,
+            0.5,
+            "ratio",
+            description="synthetic-aperture wire peak over the ideal sweep's",
+        ),
+    ]
+
+
 _NO_CONTACT = {"force_band": 0.0, "path_mean": 25.0, "coverage": 25.0}
 
 #: Per-exercise weights (changes to :func:`default_terms`); see the module docstring.
 EXERCISE_WEIGHTS: dict[str, dict[str, float]] = {
-    "stratus_force": {},
-    "stratus_line": _NO_CONTACT,
+    "stratus_force": {"path_mean": 10.0, "coverage": 10.0},
+    "stratus_line": {"force_band": 0.0, "path_mean": 15.0, "coverage": 15.0},
     "curve_follow": _NO_CONTACT,
     "lkt2005_curve": _NO_CONTACT,
     "plane_guard": _NO_CONTACT,
@@ -306,12 +368,11 @@ EXERCISE_WEIGHTS: dict[str, dict[str, float]] = {
 
 
 def rubric_for(plan: ExercisePlan) -> list[Term]:
-    """The rubric of an exercise: the default terms with its weights (EXERCISE_WEIGHTS)."""
+    """The rubric of an exercise: the default terms, and the image terms of a STRATUS
+    exercise, with its weights (EXERCISE_WEIGHTS)."""
     weights = EXERCISE_WEIGHTS.get(plan.exercise, {} if plan.contact else _NO_CONTACT)
-    return [
-        dataclasses.replace(term, weight=weights.get(term.name, term.weight))
-        for term in default_terms(plan)
-    ]
+    terms = default_terms(plan) + (image_terms() if plan.imaging else [])
+    return [dataclasses.replace(term, weight=weights.get(term.name, term.weight)) for term in terms]
 
 
 # ----- scoring -------------------------------------------------------------------------------
@@ -319,26 +380,45 @@ def rubric_for(plan: ExercisePlan) -> list[Term]:
 
 @dataclass(frozen=True)
 class TermScore:
-    """One line of the breakdown."""
+    """One line of the breakdown.
+
+    Attributes:
+        raw: The measured value; None for an image term without a value (pending, failed).
+        pending: An image term whose reconstruction has not finished (0 points meanwhile).
+        note: Why an image term has no value (pending, or the reconstruction's error).
+    """
 
     name: str
-    raw: float
+    raw: float | None
     unit: str
     points: float
     max_points: float
     full: float
     zero: float
     description: str
+    pending: bool = False
+    note: str = ""
 
 
 @dataclass(frozen=True)
 class Score:
-    """A scored attempt: total 0–100 and the breakdown, plus the motion metrics."""
+    """A scored attempt: total 0–100 and the breakdown, plus the motion metrics.
+
+    Attributes:
+        image: The image measures the image terms read (STRATUS exercises), with their
+            ``state`` (pending, done, failed); None without image terms.
+    """
 
     exercise: str
     total: float
     terms: tuple[TermScore, ...]
     motion: dict[str, float | int] | None
+    image: dict[str, Any] | None = None
+
+    @property
+    def pending(self) -> bool:
+        """Whether image terms wait for their reconstruction (the total lacks them)."""
+        return any(term.pending for term in self.terms)
 
     def term(self, name: str) -> TermScore:
         for term in self.terms:
@@ -350,18 +430,60 @@ class Score:
         return [dataclasses.asdict(term) for term in self.terms]
 
     def as_dict(self) -> dict[str, Any]:
-        return {
+        out: dict[str, Any] = {
             "exercise": self.exercise,
             "total": self.total,
             "terms": self.breakdown(),
             "motion": self.motion,
         }
+        if self.image is not None:
+            out["image"] = self.image
+            out["pending"] = self.pending
+        return out
+
+
+def _image_line(term: Term, image: Mapping[str, Any] | None) -> TermScore:
+    """An image term's line: from the image measures, or pending / failed (0 points)."""
+    state = None if image is None else image.get("state")
+    raw: float | None = None
+    pending, note = False, ""
+    if state == "done":
+        value = image.get(IMAGE_TERMS[term.name]) if image is not None else None
+        raw = None if value is None else float(value)
+        if raw is None or not math.isfinite(raw):
+            raw, note = None, "not measurable on the image (no −6 dB width)"
+    elif state == "failed":
+        error = "" if image is None else str(image.get("error") or "")
+        note = f"no image: {error}" if error else "no image"
+    else:
+        pending, note = True, "pending: the synthetic aperture is being reconstructed"
+    return TermScore(
+        name=term.name,
+        raw=raw,
+        unit=term.unit,
+        points=term.points(math.nan if raw is None else raw),
+        max_points=term.max_points,
+        full=term.full,
+        zero=term.zero,
+        description=term.description,
+        pending=pending,
+        note=note,
+    )
 
 
 def score_attempt(
-    trace: AttemptTrace, plan: ExercisePlan, terms: Sequence[Term] | None = None
+    trace: AttemptTrace,
+    plan: ExercisePlan,
+    terms: Sequence[Term] | None = None,
+    *,
+    image: Mapping[str, Any] | None = None,
 ) -> Score:
     """Score an attempt against its exercise's plan (``terms``: default :func:`rubric_for`).
+
+    Args:
+        image: The attempt's image measures (`app.training.images.image_measures`, with
+            ``state`` "done", or ``{"state": "failed", "error": ...}``); None or
+            ``{"state": "pending"}``: the image terms are pending (0 points until rescored).
 
     Raises:
         ScoringError: A term names no registered measure.
@@ -370,10 +492,14 @@ def score_attempt(
     window = trace.window(plan.start)
     lines = []
     for term in terms:
+        if term.name in IMAGE_TERMS:
+            lines.append(_image_line(term, image))
+            continue
         measure = TERM_MEASURES.get(term.name)
         if measure is None:
             raise ScoringError(
-                f"term {term.name!r}: no such measure; registered: {sorted(TERM_MEASURES)}"
+                f"term {term.name!r}: no such measure; registered: "
+                f"{sorted([*TERM_MEASURES, *IMAGE_TERMS])}"
             )
         raw = float(measure(window, trace, plan))
         lines.append(
@@ -395,7 +521,21 @@ def score_attempt(
         ).as_dict()
     except MotionDataError:
         motion = None
-    return Score(exercise=plan.exercise, total=total, terms=tuple(lines), motion=motion)
+    has_image = any(term.name in IMAGE_TERMS for term in terms)
+    summary = None
+    if has_image:
+        summary = {"state": "pending"} if image is None else _jsonable(image)
+    return Score(
+        exercise=plan.exercise, total=total, terms=tuple(lines), motion=motion, image=summary
+    )
+
+
+def _jsonable(image: Mapping[str, Any]) -> dict[str, Any]:
+    """The image measures as kept in the score: non-finite numbers as None."""
+    return {
+        key: None if isinstance(value, float) and not math.isfinite(value) else value
+        for key, value in image.items()
+    }
 
 
 def score_session(session: Any, plan: ExercisePlan | None = None) -> Score:

@@ -140,6 +140,30 @@ class Event:
     detail: dict[str, Any]
 
 
+ImageState = Literal["pending", "done", "failed"]
+IMAGE_STATES: tuple[str, ...] = get_args(ImageState)
+
+
+@dataclass(frozen=True)
+class AttemptImage:
+    """An attempt's synthetic-aperture images (STRATUS exercises; `app.training.images`).
+
+    Attributes:
+        state: "pending" (to be reconstructed), "done" or "failed".
+        measures: The image measures (see `app.training.images.image_measures`).
+        images: PNG bytes by name: "single" (one pose) and "synthetic" (done only).
+        error: Why the reconstruction failed (failed only).
+        updated: Unix time [s] of the last change.
+    """
+
+    attempt_id: int
+    state: ImageState
+    measures: dict[str, Any]
+    images: dict[str, bytes]
+    error: str | None
+    updated: float
+
+
 @dataclass(frozen=True)
 class Samples:
     """An attempt's samples, oldest first, as read-only arrays (N rows).
@@ -709,6 +733,142 @@ class TrainingStore:
                 "SELECT t, kind, detail FROM events WHERE attempt_id = ? ORDER BY id", (key,)
             ).fetchall()
         return [Event(t=t, kind=kind, detail=json.loads(detail)) for t, kind, detail in rows]
+
+    # ----- synthetic-aperture images (app.training.images) --------------------------------
+
+    def set_attempt_image(
+        self,
+        attempt_id: int,
+        state: ImageState,
+        *,
+        measures: Mapping[str, Any] | None = None,
+        images: Mapping[str, bytes] | None = None,
+        error: str | None = None,
+    ) -> AttemptImage:
+        """Record (or replace) an attempt's synthetic-aperture image record.
+
+        Args:
+            state: "pending" (to be reconstructed), "done" or "failed".
+            measures: JSON object: the image measures (done) or what is known (pending).
+            images: PNG bytes by name, "single" and "synthetic" (done).
+            error: Why it failed (failed).
+
+        Raises:
+            UnknownAttemptError: No such attempt. RecordValueError: A bad state or measures.
+        """
+        key = _record_id(attempt_id, "attempt id")
+        if state not in IMAGE_STATES:
+            raise RecordValueError(
+                f"image state must be one of {list(IMAGE_STATES)}, got {state!r}"
+            )
+        text = to_json(dict(measures or {}), "image measures")
+        pictures = dict(images or {})
+        with self._errors():
+            try:
+                self._conn.execute(
+                    "INSERT OR REPLACE INTO attempt_images (attempt_id, state, measures, "
+                    "single_png, synthetic_png, error, updated) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    (
+                        key,
+                        state,
+                        text,
+                        pictures.get("single"),
+                        pictures.get("synthetic"),
+                        None if error is None else str(error)[:2000],
+                        time.time(),
+                    ),
+                )
+            except sqlite3.IntegrityError:
+                raise UnknownAttemptError(f"unknown attempt id {attempt_id!r}") from None
+        image = self.attempt_image(key)
+        assert image is not None
+        return image
+
+    def attempt_image(self, attempt_id: int) -> AttemptImage | None:
+        """An attempt's image record (None: it has none, e.g. not a STRATUS exercise)."""
+        key = _record_id(attempt_id, "attempt id")
+        with self._errors():
+            row = self._conn.execute(
+                "SELECT attempt_id, state, measures, single_png, synthetic_png, error, updated "
+                "FROM attempt_images WHERE attempt_id = ?",
+                (key,),
+            ).fetchone()
+        if row is None:
+            return None
+        images = {
+            name: bytes(png)
+            for name, png in (("single", row[3]), ("synthetic", row[4]))
+            if png is not None
+        }
+        return AttemptImage(
+            attempt_id=row[0],
+            state=row[1],
+            measures=json.loads(row[2]),
+            images=images,
+            error=row[5],
+            updated=row[6],
+        )
+
+    def pending_images(self) -> list[int]:
+        """Ids of the attempts whose image is still to be reconstructed, oldest first."""
+        with self._errors():
+            rows = self._conn.execute(
+                "SELECT attempt_id FROM attempt_images WHERE state = 'pending' ORDER BY attempt_id"
+            ).fetchall()
+        return [int(row[0]) for row in rows]
+
+    def rescore_attempt(self, attempt_id: int, score: Mapping[str, Any]) -> Attempt:
+        """Replace the score of a finished attempt (its image terms, once they are known).
+
+        Raises:
+            UnknownAttemptError: No such attempt. AttemptEndedError: It is not finished (still
+                running, aborted or interrupted: nothing to rescore). RecordValueError: The score
+                is not a JSON object. Nothing is changed on error.
+        """
+        key = _record_id(attempt_id, "attempt id")
+        if not isinstance(score, Mapping):
+            raise RecordValueError(f"score must be a JSON object, got {score!r:.200}")
+        text = to_json(dict(score), "score")
+        with self._errors():
+            cursor = self._conn.execute(
+                "UPDATE attempts SET score = ? WHERE id = ? AND outcome = 'finished'", (text, key)
+            )
+            if cursor.rowcount == 0:
+                previous = self.attempt(key)
+                raise AttemptEndedError(
+                    f"attempt {key} is {previous.outcome}, not finished: its score is not changed"
+                )
+            return self.attempt(key)
+
+    def image_reference(self, key: str) -> tuple[dict[str, Any], dict[str, bytes]] | None:
+        """A cached reference reconstruction (the ideal sweep's) by key: (result, PNGs)."""
+        with self._errors():
+            row = self._conn.execute(
+                "SELECT result, single_png, synthetic_png FROM image_references WHERE key = ?",
+                (str(key),),
+            ).fetchone()
+        if row is None:
+            return None
+        return json.loads(row[0]), {"single": bytes(row[1]), "synthetic": bytes(row[2])}
+
+    def put_image_reference(
+        self, key: str, exercise: str, result: Mapping[str, Any], images: Mapping[str, bytes]
+    ) -> None:
+        """Cache a reference reconstruction under ``key`` (replacing one of the same key)."""
+        text = to_json(dict(result), "reference result")
+        with self._errors():
+            self._conn.execute(
+                "INSERT OR REPLACE INTO image_references (key, exercise, result, single_png, "
+                "synthetic_png, created) VALUES (?, ?, ?, ?, ?, ?)",
+                (
+                    str(key),
+                    str(exercise),
+                    text,
+                    bytes(images["single"]),
+                    bytes(images["synthetic"]),
+                    time.time(),
+                ),
+            )
 
 
 def event_params(t: Any, kind: Any, detail: Any = None) -> tuple[float, str, str]:
