@@ -13,16 +13,17 @@ never waits for a reconstruction.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import Response
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.stratus_sa.jobs import JobStatus
-
 from .http_errors import COMMAND_RESPONSES, error_responses
 from .stratus_live import LiveReconstructions, NoStratusError, ReconstructionBusyError
+
+if TYPE_CHECKING:
+    from app.stratus_sa.jobs import JobStatus
 
 #: Largest unknown tracking error accepted, [µm] (beyond ~100 µm at 5–8 MHz nothing is coherent).
 MAX_TRACKING_ERROR_UM = 10_000.0

@@ -17,10 +17,13 @@ second one.
 from __future__ import annotations
 
 import threading
+from typing import TYPE_CHECKING
 
 from app.errors import ScanguideError
 from app.runtime import SimulationRunner
-from app.stratus_sa.jobs import JobStatus, ReconstructionJobs, ReconstructionRequest, shared_jobs
+
+if TYPE_CHECKING:  # app.stratus_sa loads pymust and matplotlib (~1 s): only on the first submit
+    from app.stratus_sa.jobs import JobStatus, ReconstructionJobs, ReconstructionRequest
 
 #: Job ids kept for `status` (the worker's own store keeps the results, `KEEP_JOBS` of them).
 KEEP_IDS = 32
@@ -60,6 +63,8 @@ class LiveReconstructions:
     @property
     def jobs(self) -> ReconstructionJobs:
         if self._jobs is None:
+            from app.stratus_sa.jobs import shared_jobs
+
             self._jobs = shared_jobs()
         return self._jobs
 
@@ -70,6 +75,8 @@ class LiveReconstructions:
             NoStratusError: The exercise has no ``[stratus]`` table.
             CommandTimeoutError, RuntimeError: The simulation thread did not hand the trace over.
         """
+        from app.stratus_sa.jobs import ReconstructionRequest
+
         recorded = self.runner.recorded_trace()
         if not recorded.stratus:
             raise NoStratusError(
@@ -89,6 +96,8 @@ class LiveReconstructions:
         """The live job queued or running, if any."""
         with self._lock:
             ids = list(self._ids)
+        if not ids:  # (nothing submitted: nothing imported yet either)
+            return None
         for job in reversed(ids):
             status = self.jobs.status(job)
             if status is not None and status.state in ("queued", "running"):

@@ -17,16 +17,18 @@ import io
 import logging
 import threading
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import viser
 from PIL import Image
 
 from app.errors import ScanguideError
-from app.stratus_sa.jobs import JobStatus
 
 from .stratus_live import LiveReconstructions, ReconstructionBusyError
+
+if TYPE_CHECKING:
+    from app.stratus_sa.jobs import JobStatus
 
 log = logging.getLogger(__name__)
 
