@@ -69,6 +69,14 @@ def _key(value: Any) -> Any:
     return tuple(value) if isinstance(value, list) else value
 
 
+def _order(levels: tuple[Any, ...]) -> tuple[tuple[int, Any], ...]:
+    """Sort key of a legend entry: numbers by value, anything else by its text."""
+    return tuple(
+        (0, v) if isinstance(v, int | float) and not isinstance(v, bool) else (1, str(v))
+        for v in levels
+    )
+
+
 def plot_results(path: Path, out_dir: Path, *, metrics: Sequence[str] | None = None) -> list[Path]:
     """Draw every (metric, factor) figure of a results file into `out_dir`; return the paths.
 
@@ -116,7 +124,8 @@ def plot_results(path: Path, out_dir: Path, *, metrics: Sequence[str] | None = N
         numeric = all(isinstance(v, int | float) and not isinstance(v, bool) for v in levels)
         position = {v: (float(v) if numeric else i) for i, v in enumerate(levels)}
         fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=100)
-        for count, (group, by_level) in enumerate(sorted(groups.items(), key=lambda g: str(g[0]))):
+        ordered = sorted(groups.items(), key=lambda g: _order(g[0]))
+        for count, (group, by_level) in enumerate(ordered):
             if count == MAX_LINES:
                 break
             xs = sorted(by_level, key=lambda v: position[v])
@@ -189,7 +198,7 @@ def plot_corners(path: Path, out_dir: Path, statistic: str = "error_mean") -> li
             lines: dict[tuple[Any, ...], list[dict[str, Any]]] = defaultdict(list)
             for row in rows:
                 lines[tuple(_key(row.get(f)) for f in line_factors)].append(row)
-            for combo, members in sorted(lines.items(), key=lambda item: str(item[0])):
+            for combo, members in sorted(lines.items(), key=lambda item: _order(item[0])):
                 xs, mean, std = [], [], []
                 for i, b in enumerate(bins):
                     values = [1e3 * float(r[f"corner.{fixture}.{b}.{statistic}"]) for r in members]
