@@ -62,6 +62,8 @@ def default_metrics(rows: Sequence[dict[str, Any]]) -> list[str]:
 
 
 def _label(value: Any) -> str:
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(_label(v) for v in value) + "]"
     return f"{value:g}" if isinstance(value, float) else str(value)
 
 
@@ -143,7 +145,8 @@ def plot_results(path: Path, out_dir: Path, *, metrics: Sequence[str] | None = N
         if numeric and min(levels) > 0 and max(levels) / min(levels) >= 10:
             ax.set_xscale("log")
         if not numeric:
-            ax.set_xticks(range(len(levels)), [_label(v) for v in levels])
+            ax.set_xticks(range(len(levels)), [_label(v) for v in levels], fontsize=7)
+            ax.tick_params(axis="x", labelrotation=20)
         seeds = max(len(v) for g in groups.values() for v in g.values())
         ax.set_xlabel(factor)
         ax.set_ylabel(f"{metric} [{unit}]" if unit else metric)
