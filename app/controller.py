@@ -60,19 +60,20 @@ import mujoco
 import numpy as np
 from scipy.linalg import lapack
 
-from .alarms import alarm_threshold
 from .errors import InvalidPoseError
 from .model import TIP_SITE, UR5_MAX_JOINT_SPEED, site_id
 from .rotations import rotate_world
+from .row_stack import SOFT, RowStack
 
 if TYPE_CHECKING:
     from .fixtures import Fixture
 
 SolverStatus = Literal["optimal", "relaxed", "fallback", "failed"]
 
-_INF = 1e30
 #: daqp constraint senses.
-_HARD, _SOFT = 0, 8
+_SOFT = SOFT
+#: mju_cholFactor's pivot floor: a pivot below it (≤ 0 in effect) means "not positive definite".
+_PIVOT_FLOOR = 1e-300
 #: A row short by more than this after the solve [m or rad] counts as given up (yielded); far
 #: above the soft rows' ρ·λ residual, far below any tolerance.
 _SHORT = 1e-8
@@ -173,15 +174,24 @@ def validate_pose(position: np.ndarray, wxyz: np.ndarray) -> tuple[np.ndarray, n
     """Return a finite position [m] and a unit wxyz quaternion, or raise InvalidPoseError."""
     p = np.asarray(position, dtype=float)
     q = np.asarray(wxyz, dtype=float)
-    # A sum is NaN or inf whenever an element is: one cheap check on the hot path.
-    if p.shape != (3,) or not math.isfinite(float(p.sum())):
+    # A sum is NaN or inf whenever an element is: one cheap check on the hot path (of Python
+    # floats: a numpy reduction costs more than the list).
+    if p.shape != (3,) or not math.isfinite(sum(p.tolist())):
         raise InvalidPoseError(f"position must be 3 finite numbers in m, got {position!r}")
-    if q.shape != (4,) or not math.isfinite(float(q.sum())):
+    if q.shape != (4,):
         raise InvalidPoseError(f"wxyz must be 4 finite numbers, got {wxyz!r}")
-    norm = math.sqrt(float(q @ q))
+    w, x, y, z = q.tolist()
+    if not math.isfinite(w + x + y + z):
+        raise InvalidPoseError(f"wxyz must be 4 finite numbers, got {wxyz!r}")
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
     if norm < 1e-9:
         raise InvalidPoseError(f"wxyz must be a non-zero quaternion, got {wxyz!r}")
-    return p, q / norm
+    return p, (q if norm == 1.0 else q / norm)  # q / 1.0 would be q itself
+
+
+def _finite_sum(values: np.ndarray) -> bool:
+    """Whether every element is finite (a sum is NaN or inf whenever an element is)."""
+    return math.isfinite(sum(values.tolist()))
 
 
 class Controller:
@@ -189,6 +199,12 @@ class Controller:
 
     The step is a function of (q, target, fixtures, params); the mink `Configuration` held here is
     only a kinematics workspace of its own (never the simulation's `MjData`).
+
+    Speed (issue 12): a step is a few dozen small numpy and MuJoCo calls, each costing about a
+    microsecond of call overhead, more than its arithmetic. So every array is preallocated and
+    written in place (`out=`), the objective is one Gram product of the weighted, rotated
+    [J | Δx_d] (`_objective`), the fixture rows are one stack refilled in place (`RowStack`),
+    and three-element arithmetic is done on Python floats.
     """
 
     def __init__(
@@ -209,12 +225,7 @@ class Controller:
         # predicted q, see `step`) a workspace of its own.
         self._predicted = mink.Configuration(model)
         self._lin = self.configuration
-        self._w_column = np.ones((6, 1))
-        self._M = np.zeros((6, 6))
-        self._dx = np.zeros(6)
-        self._damping = 0.0
-        self._damping_eye = np.zeros((model.nv, model.nv))
-        self._eye = np.eye(model.nv)
+        nv = model.nv
         self._tip_wxyz = np.array([1.0, 0.0, 0.0, 0.0])
         self._lin_wxyz = self._tip_wxyz  # the same array unless a prediction is given
         self._predicted_wxyz = np.array([1.0, 0.0, 0.0, 0.0])
@@ -222,20 +233,58 @@ class Controller:
         self._singular_value = math.inf
         self._rel = np.empty(4)
         self._jacobians: dict[str, np.ndarray] = {}
-        self._weights: tuple[float, ...] = ()
-        nv = model.nv
-        self._q_lower = model.jnt_range[:, 0].copy()
-        self._q_upper = model.jnt_range[:, 1].copy()
-        self._limits = np.concatenate((self._q_upper, self._q_lower))
-        self._box_low = np.zeros(2 * nv)
-        self._box_high = np.zeros(2 * nv)
         self._jacobian_buffers: dict[str, np.ndarray] = {}
         self._site_ids: dict[str, int] = {}
         self._frame_views: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
-        self._bounds_cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._safety_cache: dict[tuple[tuple[int, bool], ...], np.ndarray] = {}
-        self._no_rows = np.zeros((0, nv))
-        self._no_h = np.zeros(0)
+        # The objective's workspace (see `_objective`): X = [J | Δx_d] in two 3-row blocks,
+        # both rotated by Rᵀ and weighted, then G = YᵀY gives H and f at once.
+        # Views into them are made here once: making a view costs as much as a small product.
+        self._dx = np.zeros(6)
+        self._dp, self._rotvec, self._dx_blocks = self._dx[:3], self._dx[3:], self._dx.reshape(2, 3)
+        self._X = np.zeros((2, 3, nv + 1))
+        self._X_J, self._X_dx = self._X[:, :, :nv], self._X[:, :, nv]
+        self._Rt = np.zeros((2, 3, 3))
+        self._Y = np.zeros((2, 3, nv + 1))
+        self._Y_rows = self._Y.reshape(6, nv + 1)
+        self._Y_rows_T = self._Y_rows.T
+        self._G = np.zeros((nv + 1, nv + 1))
+        self._G_H, self._G_f = self._G[:nv, :nv], self._G[:nv, nv]
+        self._H = np.zeros((nv, nv))
+        self._f = np.zeros(nv)
+        self._JtJ = np.zeros((nv, nv))
+        # The tip's Jacobian buffer, with its halves and blocks as views.
+        self._J = np.zeros((6, nv))
+        self._J_halves = (self._J[:3], self._J[3:])
+        self._J_blocks, self._J_T = self._J.reshape(2, 3, nv), self._J.T
+        self._jacobian_buffers[frame] = self._J
+        self._frame_id = site_id(model, frame)
+        self._qpos: dict[int, np.ndarray] = {}
+        self._has_equality = model.neq > 0
+        # The tip's (position, rotation, flat rotation) views in each kinematics workspace.
+        self._tip_views = {
+            id(c): (
+                c.data.site_xpos[self._frame_id],
+                c.data.site_xmat[self._frame_id].reshape(3, 3),
+                c.data.site_xmat[self._frame_id],
+            )
+            for c in (self.configuration, self._predicted)
+        }
+        self._lin_tip = self._tip_views[id(self.configuration)]
+        self._shifted = np.zeros((nv, nv))
+        self._weights: tuple[float, ...] = ()
+        self._w = np.ones((2, 3, 1))
+        self._damping = math.nan
+        self._damping_eye = np.zeros((nv, nv))
+        self._threshold = math.nan
+        self._threshold_eye = np.zeros((nv, nv))
+        # The joint box: [q_U; q_L], and its clip [[0, step]; [−step, 0]] (see `_joint_box`).
+        self._limits = np.stack((model.jnt_range[:, 1], model.jnt_range[:, 0]))
+        self._box_high = np.zeros((2, nv))
+        self._box_low = np.zeros((2, nv))
+        self._box_step = math.nan  # the step the two clips above hold
+        self._change = np.zeros((2, 1))
+        self._window = np.zeros((2, nv))
+        self._stack = RowStack(nv, frame)
         for fixture in self.fixtures:
             self._site_ids[fixture.frame] = site_id(model, fixture.frame)
 
@@ -263,6 +312,16 @@ class Controller:
             data = configuration.data
             views = cache[frame] = (data.site_xpos[sid], data.site_xmat[sid].reshape(3, 3))
         return views
+
+    def _set_linearisation(self, predicted: bool) -> None:
+        """Linearise at the measured configuration, or at the predicted one's workspace."""
+        self._lin = self._predicted if predicted else self.configuration
+        self._lin_wxyz = self._predicted_wxyz if predicted else self._tip_wxyz
+        self._lin_tip = self._tip_views[id(self._lin)]
+
+    def _lin_pose(self, frame: str) -> tuple[np.ndarray, np.ndarray]:
+        """A site's pose where this step linearises."""
+        return self._pose(self._lin, frame)
 
     def frame_jacobian(self, frame: str) -> np.ndarray:
         """World-frame 6×nv Jacobian [∂p; ∂α] of a site where the last step linearised.
@@ -292,21 +351,26 @@ class Controller:
         limit times Δt: a bounded spring toward the handle. Translation and rotation are split,
         so a large blocked offset (the operator pushing into a fixture) never turns into a
         rotation.
+
+        Returns:
+            (Δp, r, wxyz): views of the controller's buffers, overwritten by the next step.
         """
         prm = self.params
-        p, R = self._pose(self._lin, self.frame)
+        p, _, R_flat = self._lin_tip
         k = min(prm.gain * prm.dt, 1.0)
-        dp = k * (target_position - p)
+        dp, rotvec = self._dp, self._rotvec
+        np.subtract(target_position, p, out=dp)
+        dp *= k
         tip_wxyz, rel = self._lin_wxyz, self._rel
-        mujoco.mju_mat2Quat(tip_wxyz, R.reshape(9))
+        mujoco.mju_mat2Quat(tip_wxyz, R_flat)
         mujoco.mju_negQuat(rel, tip_wxyz)
         mujoco.mju_mulQuat(rel, target_wxyz, rel)
         if rel[0] < 0.0:  # the short way round
             rel *= -1.0
-        rotvec = np.empty(3)
         mujoco.mju_quat2Vel(rotvec, rel, 1.0 / k)  # rotation vector times k
         for vector, limit in ((dp, prm.max_linear_speed), (rotvec, prm.max_angular_speed)):
-            norm = math.sqrt(float(vector @ vector))
+            x, y, z = vector.tolist()
+            norm = math.sqrt(x * x + y * y + z * z)
             if norm > limit * prm.dt:
                 vector *= limit * prm.dt / norm
         return dp, rotvec, tip_wxyz
@@ -333,34 +397,50 @@ class Controller:
 
         The residual is expressed in the probe-tip frame (so W weighs lateral, elevational and
         axial motion), J is the tip's world-frame Jacobian, shared with the fixture rows.
+        With Y = W·blockdiag(Rᵀ, Rᵀ)·[J | Δx_d] (world-frame motion → weighted probe-frame
+        residual), G = YᵀY holds H = (WJ)ᵀWJ in its first nv columns and −f in its last: one
+        product instead of three. H and f are the controller's buffers.
         """
         prm = self.params
-        dp, rotvec, _ = self._spring_step(position, wxyz)
-        _, R = self._pose(self._lin, self.frame)
-        J = self.frame_jacobian(self.frame)
+        self._spring_step(position, wxyz)
+        R = self._lin_tip[1]
+        # The tip's Jacobian, into its own buffer (shared with the rows via frame_jacobian).
+        J = self._J
+        mujoco.mj_jacSite(self.model, self._lin.data, *self._J_halves, self._frame_id)
+        self._jacobians[self.frame] = J
+        nv = self.model.nv
         if prm.weights != self._weights:
-            self._w_column = np.asarray(prm.weights, dtype=float)[:, None]
+            self._w = np.asarray(prm.weights, dtype=float).reshape(2, 3, 1)
             self._weights = prm.weights
-        # M = W · blockdiag(Rᵀ, Rᵀ): world-frame motion → weighted probe-frame residual.
-        M = self._M
-        M[:3, :3] = R.T
-        M[3:, 3:] = R.T
-        M *= self._w_column
-        dx = self._dx
-        dx[:3] = dp
-        dx[3:] = rotvec
-        WJ = M @ J
-        H = WJ.T @ WJ
+        self._X_J[...] = self._J_blocks
+        self._X_dx[...] = self._dx_blocks
+        self._Rt[...] = R.T
+        Y = self._Y
+        np.matmul(self._Rt, self._X, out=Y)
+        np.multiply(Y, self._w, out=Y)
+        np.matmul(self._Y_rows_T, self._Y_rows, out=self._G)
+        H, f = self._H, self._f
+        if prm.damping != self._damping:
+            self._damping_eye = prm.damping * np.eye(nv)
+            self._damping = prm.damping
+        np.add(self._G_H, self._damping_eye, out=H)
+        np.negative(self._G_f, out=f)
         self._singular_value = math.inf
         if prm.singularity_damping > 0.0:
             # σ_min(J)² is the smallest eigenvalue of JᵀJ (J, not W·J: a zero weight, an axis
             # left to the fixtures, is not a singularity of the arm). Far from a singularity a
             # Cholesky factorisation of JᵀJ − σ₀²I succeeds, which proves σ_min > σ₀ at a
-            # third of an eigenvalue solve's cost; only near one is σ_min computed.
-            JtJ = J.T @ J
+            # third of an eigenvalue solve's cost; only near one is σ_min computed. MuJoCo's
+            # mju_cholFactor counts the pivots below its floor: full rank = every pivot > 0.
+            JtJ = self._JtJ
+            np.matmul(self._J_T, J, out=JtJ)
             threshold = prm.singularity_threshold
-            shifted = JtJ - (threshold * threshold) * self._eye
-            if lapack.dpotrf(shifted, lower=1, clean=0, overwrite_a=1)[1] == 0:
+            if threshold != self._threshold:
+                self._threshold_eye = (threshold * threshold) * np.eye(nv)
+                self._threshold = threshold
+            shifted = self._shifted
+            np.subtract(JtJ, self._threshold_eye, out=shifted)
+            if mujoco.mju_cholFactor(shifted, _PIVOT_FLOOR) == nv:
                 sigma = math.inf
             else:
                 smallest = lapack.dsyevr(JtJ, compute_v=0, range="I", il=1, iu=1)[0][0]
@@ -368,105 +448,69 @@ class Controller:
             self._singular_value = sigma
             if sigma < threshold:
                 ratio = sigma / prm.singularity_threshold
-                H.flat[:: self.model.nv + 1] += prm.singularity_damping * (1.0 - ratio * ratio)
-        if prm.damping != self._damping:
-            self._damping_eye = prm.damping * np.eye(self.model.nv)
-            self._damping = prm.damping
-        H += self._damping_eye
-        return H, -((M @ dx) @ WJ)
+                H.flat[:: nv + 1] += prm.singularity_damping * (1.0 - ratio * ratio)
+        return H, f
 
-    def _joint_box(
-        self, q: np.ndarray, dq_previous: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Simple bounds on Δq [rad]: joint position limits (as mink's), speed limits and, given
-        the previous command, the acceleration limit |Δq − Δq_prev| ≤ q̈_max·Δt²."""
+    def _joint_box(self, q: np.ndarray, dq_previous: np.ndarray | None = None) -> None:
+        """Simple bounds on Δq [rad], written into the stack's box (upper; lower): joint
+        position limits (as mink's), speed limits and, given the previous command, the
+        acceleration limit |Δq − Δq_prev| ≤ q̈_max·Δt²."""
         prm = self.params
         step = prm.joint_speed_limit * prm.dt
-        nv = self.model.nv
         # Both sides at once: [q_U − q; q_L − q]·gain, clipped to [0, step] and [−step, 0]. The
         # clip at 0 keeps Δq = 0 feasible even outside a limit (never expected).
-        box = self._limits - np.concatenate((q, q))
+        stack = self._stack
+        box = stack.box
+        np.subtract(self._limits, q, out=box)
         box *= prm.position_limit_gain
-        self._box_low[nv:] = -step
-        self._box_high[:nv] = step
+        if step != self._box_step:
+            self._box_high[0] = step
+            self._box_low[1] = -step
+            self._box_step = step
         np.minimum(box, self._box_high, out=box)  # ufuncs: far cheaper than np.clip's wrapper
         np.maximum(box, self._box_low, out=box)
-        lower, upper = box[nv:], box[:nv]
         if dq_previous is None or not math.isfinite(prm.joint_acceleration_limit):
-            return lower, upper
-        # The acceleration window, clipped into the position/speed box: where the two do not
-        # overlap (a joint that must brake harder near its limit) the position limit wins.
+            return
+        # The acceleration window [Δq_prev + change; Δq_prev − change], clipped into the
+        # position/speed box: where the two do not overlap (a joint that must brake harder
+        # near its limit) the position limit wins. As lower ≤ 0 ≤ upper, clipping the window's
+        # two sides at once is the same as clipping each.
         change = prm.joint_acceleration_limit * prm.dt * prm.dt
-        window_low = np.minimum(np.maximum(dq_previous - change, lower), upper)
-        window_high = np.maximum(np.minimum(dq_previous + change, upper), lower)
-        return window_low, window_high
+        self._change[0, 0], self._change[1, 0] = change, -change
+        window = self._window
+        np.add(dq_previous, self._change, out=window)
+        np.minimum(window, stack.box_upper, out=window)
+        np.maximum(window, stack.box_lower, out=box)
 
-    def _bounds(self, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Reusable daqp bound and sense arrays for nv simple bounds and m rows."""
-        if self._bounds_cache is None or len(self._bounds_cache[2]) != self.model.nv + m:
-            bupper = np.full(self.model.nv + m, _INF)
-            sense = np.zeros(self.model.nv + m, dtype=np.int32)
-            self._bounds_cache = (bupper, np.zeros(self.model.nv + m), sense)
-        return self._bounds_cache
-
-    def _safety_rows(self, owners: list[tuple[str, int, bool]]) -> np.ndarray:
-        """Boolean mask of the safety rows in row order (cached per fixture layout)."""
-        layout = tuple((count, is_safety) for _, count, is_safety in owners)
-        mask = self._safety_cache.get(layout)
-        if mask is None:
-            mask = np.repeat([s for _, s in layout], [c for c, _ in layout]).astype(bool)
-            self._safety_cache = {layout: mask}
-        return mask
-
-    def _fixture_rows(
-        self,
-    ) -> tuple[
-        np.ndarray, np.ndarray, list[tuple[str, int, bool]], dict[str, float], dict[str, float]
-    ]:
-        """Every enabled fixture's rows on Δq, and its error on the measured configuration.
-
-        The rows are linearised where the step linearises (the predicted configuration, when
-        given); errors and violations are always the measured frame's.
-
-        Returns:
-            (A, h, (fixture name, row count, is safety) in row order, errors, violations).
-        """
-        blocks_A: list[np.ndarray] = []
-        blocks_h: list[np.ndarray] = []
-        owners: list[tuple[str, int, bool]] = []
+    def _fixture_errors(self) -> tuple[dict[str, float], dict[str, float]]:
+        """Every enabled fixture's error and violation on the measured configuration."""
         errors: dict[str, float] = {}
         violations: dict[str, float] = {}
-        recovery = self.params.recovery_speed * self.params.dt
-        approach = self.params.approach_fraction
         outside = False
-        for fixture in self.fixtures:
-            if not fixture.enabled:
-                continue
-            p, R = self._pose(self._lin, fixture.frame)
-            Hx, hx = fixture.rows(p, R)
-            blocks_A.append(Hx @ self.frame_jacobian(fixture.frame))
-            # Velocity damper: a row with room to spare (h < 0) may use only the fraction
-            # `approach` of it per cycle: the command nears a wall geometrically, and the
-            # servo, which cannot stop dead within a cycle, does not carry the arm past it.
-            if approach != 1.0:  # approach·h where h < 0, h where h ≥ 0 (0 < approach ≤ 1)
-                hx = np.maximum(hx, approach * hx)
-            # Bounded return: when violated by more than one recovery step, relax the whole
-            # fixture uniformly (a larger ε) so that its worst row asks for exactly one step.
-            worst = max(hx.tolist(), default=0.0)  # cheaper than ndarray.max() for a few rows
-            blocks_h.append(hx - (worst - recovery) if worst > recovery else hx)
-            owners.append((fixture.name, len(hx), fixture.priority == "safety"))
-            if self._lin is not self.configuration:
-                p, R = self._pose(self.configuration, fixture.frame)
+        measured = self.configuration
+        for slot in self._stack.slots:
+            fixture = slot.fixture
+            p, R = self._pose(measured, fixture.frame)
             err = fixture.error(p, R)
             tolerance = fixture.tolerance
             errors[fixture.name] = err
             violations[fixture.name] = err - tolerance if err > tolerance else 0.0
-            if err - tolerance > alarm_threshold(fixture.type_name):
+            if err - tolerance > slot.alarm:
                 outside = True
         self._measured_outside = outside
-        if not blocks_A:
-            return self._no_rows, self._no_h, owners, errors, violations
-        return np.concatenate(blocks_A), np.concatenate(blocks_h), owners, errors, violations
+        return errors, violations
+
+    def _kinematics(self, configuration: mink.Configuration, q: np.ndarray) -> None:
+        """Site poses and what mj_jacSite needs (mink's `Configuration.update`, inlined)."""
+        data = configuration.data
+        qpos = self._qpos.get(id(configuration))
+        if qpos is None:
+            qpos = self._qpos[id(configuration)] = data.qpos  # a view: made once
+        qpos[...] = q
+        mujoco.mj_kinematics(self.model, data)
+        mujoco.mj_comPos(self.model, data)
+        if self._has_equality:
+            mujoco.mj_makeConstraint(self.model, data)
 
     def step(
         self,
@@ -498,40 +542,59 @@ class Controller:
             InvalidPoseError: q or the target is not finite (nothing is changed).
         """
         q = np.asarray(q, dtype=float)
-        if q.shape != (self.model.nq,) or not math.isfinite(float(q.sum())):
+        if q.shape != (self.model.nq,) or not _finite_sum(q):
             raise InvalidPoseError(f"q must be {self.model.nq} finite joint angles, got {q!r}")
         q_lin = q
         if q_predicted is not None:
             q_lin = np.asarray(q_predicted, dtype=float)
-            if q_lin.shape != q.shape or not math.isfinite(float(q_lin.sum())):
+            if q_lin.shape != q.shape or not _finite_sum(q_lin):
                 raise InvalidPoseError(
                     f"q_predicted must be {self.model.nq} finite joint angles, got {q_predicted!r}"
                 )
         target_position, target_wxyz = validate_pose(target_position, target_wxyz)
-        self.configuration.update(q)
-        if q_predicted is None:
-            self._lin, self._lin_wxyz = self.configuration, self._tip_wxyz
-        else:
-            self._predicted.update(q_lin)
-            self._lin, self._lin_wxyz = self._predicted, self._predicted_wxyz
+        self._kinematics(self.configuration, q)
+        self._set_linearisation(q_predicted is not None)
+        if q_predicted is not None:
+            self._kinematics(self._predicted, q_lin)
         self._jacobians.clear()
         H, f = self._objective(target_position, target_wxyz)
         if q_predicted is not None:  # the measured tip's orientation, for `tip_wxyz`
             mujoco.mju_mat2Quat(self._tip_wxyz, self.frame_pose(self.frame)[1].reshape(9))
-        lower, upper = self._joint_box(q_lin, dq_previous)
+        stack = self._stack
+        stack.sync(self.fixtures, self._lin_pose)
+        self._joint_box(q_lin, dq_previous)
+        prm = self.params
+        stack.fill(
+            self._lin_pose,
+            self.frame_jacobian,
+            approach=prm.approach_fraction,
+            recovery=prm.recovery_speed * prm.dt,
+        )
+        errors, violations = self._fixture_errors()
+        return self._solve(H, f, errors, violations)
 
-        A, h_rows, owners, errors, violations = self._fixture_rows()
+    def _solve(
+        self,
+        H: np.ndarray,
+        f: np.ndarray,
+        errors: dict[str, float],
+        violations: dict[str, float],
+    ) -> StepResult:
+        """The QP over the stack (see the module docstring's priority scheme), and its report."""
+        stack = self._stack
         nv = self.model.nv
-        m = len(h_rows)
-        bupper, blower, sense = self._bounds(m)
-        bupper[:nv] = upper
-        blower[:nv] = lower
-        blower[nv:] = h_rows
-        safety = self._safety_rows(owners)
-        sense[nv:] = np.where(safety, _HARD, _SOFT)
+        A, h_rows, sense = stack.A, stack.h, stack.sense
+        m = stack.m
         t0 = time.perf_counter()
         x, _, exitflag, info = daqp.solve(
-            H, f, A, bupper, blower, sense, rho_soft=self.params.rho_soft, primal_tol=_PRIMAL_TOL
+            H,
+            f,
+            A,
+            stack.upper,
+            stack.lower,
+            sense,
+            rho_soft=self.params.rho_soft,
+            primal_tol=_PRIMAL_TOL,
         )
         iterations = int(info.get("iterations", 0))
         status: SolverStatus
@@ -539,39 +602,39 @@ class Controller:
             status = "optimal"
         elif exitflag == 2:
             status = "relaxed"
-        elif safety.any():
+        elif stack.any_safety:
             # The safety rows contradict each other (or the joint box): meet them least-squares.
-            x, exitflag, info, used = self._contradictory_safety(H, f, A, safety, sense)
+            x, exitflag, info, used = self._contradictory_safety(H, f)
             iterations += used + int(info.get("iterations", 0))
             status = "relaxed" if exitflag > 0 else "failed"
         if exitflag <= 0:
             # Should not happen with a box containing 0; never freeze on it.
-            x, _, exitflag, info = daqp.solve(H, f, np.zeros((0, nv)), upper, lower)
+            x, _, exitflag, info = daqp.solve(
+                H, f, np.zeros((0, nv)), stack.upper[:nv], stack.lower[:nv]
+            )
             iterations += int(info.get("iterations", 0))
             status = "fallback" if exitflag > 0 else "failed"
             m = 0
         solve_time = time.perf_counter() - t0
         dq = np.asarray(x, dtype=float)
-        if status == "failed" or not math.isfinite(float(dq.sum())):
+        if status == "failed" or not _finite_sum(dq):
             dq = np.zeros(nv)
             status = "failed"
         active: tuple[str, ...] = ()
         shortfalls: dict[str, float] = {}
         yielded: tuple[tuple[str, str], ...] = ()
-        if owners:
-            short = h_rows - A @ dq
+        if stack.slots:
+            short = (h_rows - A @ dq).tolist()
             # daqp's working set: rows with a non-zero multiplier are at their bound.
             lam = info["lam"]
-            if m and len(lam) == nv + len(h_rows):
-                at_bound = lam[nv:] != 0.0
-            else:  # no multipliers of these rows (fallback, or stage 1's answer kept)
-                at_bound = np.zeros(len(h_rows), dtype=bool)
+            # (None of these rows' multipliers after a fallback, or when stage 1's answer is kept.)
+            has_rows = m and len(lam) == nv + m
+            multipliers = lam[nv:].tolist() if has_rows else [0.0] * len(short)
             active_names, short_guidance, active_safety = [], [], []
-            start = 0
-            for name, count, is_safety in owners:
-                worst = max(short[start : start + count].tolist())
+            for name, start, stop, is_safety in stack.owners:
+                worst = max(short[start:stop], default=0.0)
                 shortfalls[name] = worst if worst > 0.0 else 0.0
-                if at_bound[start : start + count].any():
+                if any(multipliers[start:stop]):  # any non-zero (−0.0 is zero)
                     active_names.append(name)
                     if is_safety:
                         active_safety.append(name)
@@ -580,7 +643,6 @@ class Controller:
                         short_guidance.append(name)
                     elif status == "optimal":
                         status = "relaxed"
-                start += count
             active = tuple(active_names)
             yielded = tuple((g, s) for g in short_guidance for s in active_safety)
             if status == "optimal" and self._measured_outside:
@@ -601,12 +663,7 @@ class Controller:
         )
 
     def _contradictory_safety(
-        self,
-        H: np.ndarray,
-        f: np.ndarray,
-        A: np.ndarray,
-        safety: np.ndarray,
-        sense: np.ndarray,
+        self, H: np.ndarray, f: np.ndarray
     ) -> tuple[np.ndarray, int, dict, int]:
         """Two-stage solve when the safety rows cannot all hold in the joint box.
 
@@ -618,8 +675,10 @@ class Controller:
         Returns:
             (x, exitflag, info, stage-1 iterations); exitflag ≤ 0 if stage 1 failed too.
         """
+        stack = self._stack
         nv = self.model.nv
-        bupper, blower, _ = self._bounds(len(safety))
+        A, safety, sense = stack.A, stack.safety, stack.sense
+        bupper, blower = stack.upper, stack.lower
         rho = self.params.rho_soft
         A_safe = A[safety]
         n_safe = len(A_safe)

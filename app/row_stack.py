@@ -1,0 +1,249 @@
+"""The enabled fixtures' rows, stacked once into preallocated QP arrays and refilled every cycle.
+
+The controller's constraint block is ``A Δq ≥ h`` with ``A = H J`` (each fixture's rows ``H`` on
+its frame's 6-D increment, times that frame's Jacobian). Building it fixture by fixture costs a
+few small numpy calls each (a copy of ``H``, a product with ``J``, a concatenation), about a
+microsecond of call overhead apiece, more than the arithmetic. So the layout (which fixture owns
+which rows, their priorities, the daqp senses) is computed only when the fixture set changes
+(`Fixture.revision`, ``enabled``), and every cycle then:
+
+- rows that are affine in the frame position (`Fixture.affine_rows`: lines, planes, points) keep
+  their constant ``H`` in the stack; all of them on the controller's frame get their ``h`` from
+  one product, ``h = c − H[:, :3] p``;
+- every other fixture writes its rows in place (`Fixture.rows_into`);
+- ``A = H J`` is one product per frame (one in all when every fixture is on the tip).
+
+The numbers are those of `Fixture.rows` (tests/test_speed_rows.py).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from .alarms import alarm_threshold
+
+if TYPE_CHECKING:
+    from .fixtures import Fixture
+
+PoseOf = Callable[[str], tuple[np.ndarray, np.ndarray]]
+RowKernel = Callable[[np.ndarray, np.ndarray], None]
+JacobianOf = Callable[[str], np.ndarray]
+
+#: An unbounded daqp bound.
+INF = 1e30
+#: daqp constraint senses.
+HARD, SOFT = 0, 8
+
+
+@dataclass(frozen=True)
+class Slot:
+    """One enabled fixture's place in the stack: rows ``start:stop``.
+
+    Attributes:
+        fixture: The fixture.
+        start: First row.
+        stop: One past the last row.
+        safety: Whether its rows are hard (priority "safety").
+        alarm: Its violation alarm threshold [m or rad] (`app.alarms.alarm_threshold`).
+        affine_main: Its rows are affine and on the controller's frame: ``h`` comes from the
+            stack's one product, and nothing is called per cycle.
+        affine: ``(H[:, :3], c)`` of an affine fixture on another frame, else None.
+    """
+
+    fixture: Fixture
+    start: int
+    stop: int
+    safety: bool
+    alarm: float
+    affine_main: bool
+    affine: tuple[np.ndarray, np.ndarray] | None
+
+
+class RowStack:
+    """Preallocated daqp arrays for nv simple bounds and the fixtures' rows.
+
+    Attributes:
+        slots: The enabled fixtures in row order.
+        m: Number of rows.
+        bounds: ``(2, nv + m)``: row 0 the upper bounds, row 1 the lower bounds (``bupper``,
+            ``blower``: the joint box, then ``INF`` and ``h`` for the rows).
+        sense: daqp senses, ``(nv + m,)``: 0 for the box, HARD or SOFT per row.
+        H: ``(m, 6)`` the rows on the frames' increments.
+        h: ``(m,)``, a view of the lower bounds of the rows.
+        A: ``(m, nv)`` the rows on Δq.
+        safety: ``(m,)`` boolean mask of the safety rows.
+    """
+
+    def __init__(self, nv: int, frame: str) -> None:
+        self.nv = nv
+        self.frame = frame
+        self._signature: list[tuple[Fixture, bool, int, str]] = []
+        # Rows already computed by a rebuild this cycle (slot index → (H, h)): a fixture's
+        # rows() may keep state (a closest-point search), so it is never called twice a cycle.
+        self._fresh: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._allocate([], ())
+
+    def _allocate(
+        self, slots: list[Slot], constants: Sequence[tuple[np.ndarray, np.ndarray] | None]
+    ) -> None:
+        nv = self.nv
+        m = slots[-1].stop if slots else 0
+        self.slots = slots
+        self.m = m
+        #: (fixture name, start, stop, is safety) of each slot, for the step's report.
+        self.owners = [(s.fixture.name, s.start, s.stop, s.safety) for s in slots]
+        self.bounds = np.zeros((2, nv + m))
+        self.bounds[0, nv:] = INF
+        self.upper, self.lower = self.bounds[0], self.bounds[1]
+        self.box = self.bounds[:, :nv]  # (2, nv): upper, lower of the joint box
+        self.box_upper, self.box_lower = self.box[0], self.box[1]
+        self.h = self.bounds[1, nv:]
+        self.H = np.zeros((m, 6))
+        self.A = np.zeros((m, nv))
+        self.c = np.zeros(m)
+        self.safety = np.zeros(m, dtype=bool)
+        self.sense = np.zeros(nv + m, dtype=np.int32)
+        for slot, constant in zip(slots, constants, strict=True):
+            rows = slice(slot.start, slot.stop)
+            self.safety[rows] = slot.safety
+            if constant is not None:  # affine rows: H stays, h = c − H[:, :3] p
+                self.H[rows], self.c[rows] = constant
+        self.sense[nv:] = np.where(self.safety, HARD, SOFT)
+        self.any_safety = bool(self.safety.any())
+        # One product gives h for every affine row on the controller's frame; other rows'
+        # values are overwritten right after it.
+        self.affine_on_frame = any(slot.affine_main for slot in slots)
+        self._H3 = self.H[:, :3]
+        self.frames = sorted({slot.fixture.frame for slot in slots} - {self.frame})
+        self._work = np.empty(m)
+        # Every cycle's work per slot, bound once to its rows (views made here, not per cycle).
+        self._kernels: list[tuple[str, RowKernel]] = []
+        for slot in slots:
+            rows = slice(slot.start, slot.stop)
+            kernel: RowKernel
+            if slot.affine is not None:
+                kernel = _AffineKernel(*slot.affine, self.h[rows])
+            elif not slot.affine_main:
+                kernel = slot.fixture.bind_rows(self.H[rows], self.h[rows])
+            else:
+                continue
+            self._kernels.append((slot.fixture.frame, kernel))
+        self._runs = [
+            (frame, [slice(s.start, s.stop) for s in slots if s.fixture.frame == frame])
+            for frame in self.frames
+        ]
+
+    def sync(self, fixtures: Sequence[Fixture], pose: PoseOf) -> None:
+        """Recompute the layout if a fixture was added, removed, toggled or re-parameterised.
+
+        Args:
+            fixtures: Every fixture, enabled or not, in order.
+            pose: (position [m], rotation matrix) of a frame where the step linearises: a
+                fixture that is not affine tells its row count by its rows there.
+        """
+        signature = self._signature
+        if len(signature) == len(fixtures):
+            for fixture, (known, enabled, revision, frame) in zip(fixtures, signature, strict=True):
+                if (
+                    fixture is not known
+                    or fixture.enabled != enabled
+                    or fixture.revision != revision
+                    or fixture.frame != frame
+                ):
+                    break
+            else:
+                return
+        self._rebuild(fixtures, pose)
+
+    def _rebuild(self, fixtures: Sequence[Fixture], pose: PoseOf) -> None:
+        slots: list[Slot] = []
+        constants: list[tuple[np.ndarray, np.ndarray] | None] = []
+        fresh: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        start = 0
+        for fixture in fixtures:
+            if not fixture.enabled:
+                continue
+            affine = fixture.affine_rows()
+            if affine is None:
+                rows = fresh[len(slots)] = fixture.rows(*pose(fixture.frame))
+                count = len(rows[1])
+            else:
+                count = len(affine[0])
+            stop = start + count
+            on_frame = affine is not None and fixture.frame == self.frame
+            slots.append(
+                Slot(
+                    fixture=fixture,
+                    start=start,
+                    stop=stop,
+                    safety=fixture.priority == "safety",
+                    alarm=alarm_threshold(fixture.type_name),
+                    affine_main=on_frame,
+                    affine=(affine[0][:, :3], affine[1])
+                    if affine is not None and not on_frame
+                    else None,
+                )
+            )
+            constants.append(affine)
+            start = stop
+        self._allocate(slots, constants)
+        self._fresh = fresh
+        self._signature = [(f, f.enabled, f.revision, f.frame) for f in fixtures]
+
+    def fill(self, pose: PoseOf, jacobian: JacobianOf, *, approach: float, recovery: float) -> None:
+        """Refill ``H``, ``h`` and ``A`` where the step linearises (after `sync`).
+
+        Args:
+            pose: (position [m], rotation matrix) of a frame where the step linearises.
+            jacobian: The world-frame 6×nv Jacobian of a frame there.
+            approach: The velocity damper's fraction (`ControllerParams.approach_fraction`).
+            recovery: The largest closing per cycle of a violated fixture [m or rad].
+        """
+        H, h = self.H, self.h
+        if self.affine_on_frame:
+            np.matmul(self._H3, pose(self.frame)[0], out=h)
+            np.subtract(self.c, h, out=h)
+        if self._fresh:  # the rows the rebuild computed this cycle: not computed again
+            for index, (H_rows, h_rows) in self._fresh.items():
+                slot = self.slots[index]
+                H[slot.start : slot.stop], h[slot.start : slot.stop] = H_rows, h_rows
+            for frame, kernel in self._kernels:  # the affine ones on other frames
+                if isinstance(kernel, _AffineKernel):
+                    kernel(*pose(frame))
+            self._fresh = {}
+        else:
+            for frame, kernel in self._kernels:
+                kernel(*pose(frame))
+        np.matmul(H, jacobian(self.frame), out=self.A)
+        for frame, runs in self._runs:  # rows on other frames: their own Jacobian
+            J = jacobian(frame)
+            for rows in runs:
+                np.matmul(H[rows], J, out=self.A[rows])
+        # Velocity damper: a row with room to spare (h < 0) may use only the fraction
+        # `approach` of it per cycle: the command nears a wall geometrically, and the servo,
+        # which cannot stop dead within a cycle, does not carry the arm past it.
+        if approach != 1.0:  # approach·h where h < 0, h where h ≥ 0 (0 < approach ≤ 1)
+            np.multiply(h, approach, out=self._work)
+            np.maximum(h, self._work, out=h)
+        # Bounded return: when violated by more than one recovery step, relax the whole fixture
+        # uniformly (a larger ε) so that its worst row asks for exactly one step.
+        values = h.tolist()  # Python floats: cheaper than a reduction per fixture
+        for slot in self.slots:
+            worst = max(values[slot.start : slot.stop], default=0.0)
+            if worst > recovery:
+                h[slot.start : slot.stop] -= worst - recovery
+
+
+class _AffineKernel:
+    """``h = c − H[:, :3] p`` of one affine fixture into its rows (on a frame of its own)."""
+
+    def __init__(self, H3: np.ndarray, c: np.ndarray, h_out: np.ndarray) -> None:
+        self._H3, self._c, self._h = H3, c, h_out
+
+    def __call__(self, p_world_frame: np.ndarray, R_world_frame: np.ndarray) -> None:
+        np.matmul(self._H3, p_world_frame, out=self._h)
+        np.subtract(self._c, self._h, out=self._h)
