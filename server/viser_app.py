@@ -10,7 +10,9 @@ Threads (none of them touches MuJoCo data; only the simulation thread does):
 - the *render* thread reads `runner.latest` at `render_hz` and is the only writer of scene and
   GUI handles: robot meshes, the gizmo (when nobody drags), fixture drawings, readouts, plot,
   and the probe's outputs (`ProbeView`: the B-mode image at ≤ 15 Hz from `imaging.latest`, in
-  the panel and as a plane at the probe; the contact-force arrow; the STRATUS readout).
+  the panel and as a plane at the probe; the contact-force arrow; the STRATUS readout) and the
+  STRATUS reconstruction's progress, images and numbers (`StratusReconstructionPanel`, whose
+  button only submits to the worker process).
 
 Usage::
 

@@ -66,8 +66,26 @@ def test_reconstruct_sweep_shows_progress_then_both_images_and_the_widths(
     page.wait_for_function(f"() => ({IMAGES_JS})().length >= {before + 2}")
     shown = page.evaluate(IMAGES_JS)
     assert len(shown) == before + 2, shown
-    page.get_by_text("single pose").first.wait_for()
-    page.get_by_text("synthetic aperture").first.wait_for()
+    page.get_by_text("single pose", exact=True).first.wait_for()
+    page.get_by_text("synthetic aperture", exact=True).first.wait_for()
     assert button.is_enabled()
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "stratus_reconstruction.png"), full_page=True)
+
+
+def test_a_sweep_not_yet_started_shows_why_nothing_was_reconstructed(
+    app: ViserApp, page: Page
+) -> None:
+    app.runner.reset()
+    app.runner.pause(True)  # before [stratus].start = 0.5 s: no pose of the sweep yet
+    try:
+        assert app.runner.latest.time < 0.5
+        page.get_by_role("button", name=BUTTON).click()
+        page.get_by_text("Reconstruction failed:").first.wait_for(timeout=240_000)
+        page.get_by_text("recorded pose(s) from [stratus].start on").first.wait_for()
+        # The previous reconstruction's images are hidden.
+        page.get_by_text("synthetic aperture", exact=True).first.wait_for(state="hidden")
+        page.get_by_text("single pose", exact=True).first.wait_for(state="hidden")
+        assert page.get_by_role("button", name=BUTTON).is_enabled()
+    finally:
+        app.runner.pause(False)
