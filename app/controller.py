@@ -246,7 +246,6 @@ class Controller:
         self._Rt = np.zeros((2, 3, 3))
         self._Y = np.zeros((2, 3, nv + 1))
         self._Y_rows = self._Y.reshape(6, nv + 1)
-        self._Y_rows_T = self._Y_rows.T
         self._G = np.zeros((nv + 1, nv + 1))
         self._G_H, self._G_f = self._G[:nv, :nv], self._G[:nv, nv]
         self._H = np.zeros((nv, nv))
@@ -255,7 +254,7 @@ class Controller:
         # The tip's Jacobian buffer, with its halves and blocks as views.
         self._J = np.zeros((6, nv))
         self._J_halves = (self._J[:3], self._J[3:])
-        self._J_blocks, self._J_T = self._J.reshape(2, 3, nv), self._J.T
+        self._J_blocks = self._J.reshape(2, 3, nv)
         self._jacobian_buffers[frame] = self._J
         self._frame_id = site_id(model, frame)
         self._qpos: dict[int, np.ndarray] = {}
@@ -418,7 +417,7 @@ class Controller:
         Y = self._Y
         np.matmul(self._Rt, self._X, out=Y)
         np.multiply(Y, self._w, out=Y)
-        np.matmul(self._Y_rows_T, self._Y_rows, out=self._G)
+        mujoco.mju_mulMatTMat(self._G, self._Y_rows, self._Y_rows)  # G = YᵀY
         H, f = self._H, self._f
         if prm.damping != self._damping:
             self._damping_eye = prm.damping * np.eye(nv)
@@ -433,7 +432,7 @@ class Controller:
             # third of an eigenvalue solve's cost; only near one is σ_min computed. MuJoCo's
             # mju_cholFactor counts the pivots below its floor: full rank = every pivot > 0.
             JtJ = self._JtJ
-            np.matmul(self._J_T, J, out=JtJ)
+            mujoco.mju_mulMatTMat(JtJ, J, J)
             threshold = prm.singularity_threshold
             if threshold != self._threshold:
                 self._threshold_eye = (threshold * threshold) * np.eye(nv)

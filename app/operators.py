@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import abc
 import bisect
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -197,6 +198,8 @@ def _pose_quaternion(value: object, name: str) -> np.ndarray:
 
 def _check_time(t: float) -> float:
     """Validate a query time ``t`` (s since start) and return it as float."""
+    if type(t) is float and 0.0 <= t < math.inf:  # the 500 Hz path: one cheap test
+        return t
     if not _is_number(t) or not math.isfinite(float(t)) or float(t) < 0.0:
         raise InvalidPoseError(f"t must be a finite time ≥ 0 s, got {t!r}")
     return float(t)
@@ -367,6 +370,15 @@ class Tremor:
         Returns:
             (3,) for scalar ``t``, (N, 3) for an array.
         """
+        if type(t) is float:  # the 500 Hz path: the same operations, fewer temporaries
+            if self.amplitude == 0.0:
+                return np.zeros(3)
+            angles = self._omega * t
+            angles += self.phases
+            np.sin(angles, out=angles)
+            displacement = angles.sum(axis=-1)
+            displacement *= self.component_amplitudes
+            return displacement
         times = np.asarray(t, dtype=float)
         if self.amplitude == 0.0:
             return np.zeros((*times.shape, 3))
@@ -563,6 +575,11 @@ class _Segment:
     q1: np.ndarray  # (4,) wxyz, sign-aligned with q0
     rotvec: np.ndarray  # (3,) rad, q1 = q0 ⊗ exp(rotvec), expressed in the q0 frame
 
+    @functools.cached_property
+    def rotates(self) -> bool:
+        """Whether the segment turns at all (rotvec ≠ 0)."""
+        return bool(np.any(self.rotvec))
+
 
 class WaypointOperator(_Perturbed):
     """Moves through waypoints with constant-velocity segments, then holds.
@@ -691,7 +708,10 @@ class WaypointOperator(_Perturbed):
             return HandlePose._trusted(segment.p1.copy(), segment.q1.copy())
         s = elapsed / segment.length
         position = (1.0 - s) * segment.p0 + s * segment.p1
-        wxyz = quat_mul(segment.q0, quat_from_rotvec(s * segment.rotvec))
+        if segment.rotates:
+            wxyz = quat_mul(segment.q0, quat_from_rotvec(s * segment.rotvec))
+        else:  # a pure translation: q0 ⊗ exp(0) is q0
+            wxyz = segment.q0.copy()
         return HandlePose._trusted(position, wxyz)
 
 

@@ -86,6 +86,13 @@ class Simulation:
         self._feedforward = self.servo.inertia_feedforward
         self._dq_prev = np.zeros(model.nv)
         self._acc = np.zeros(model.nv)
+        # Per-step buffers and MjData views, made once (an MjData attribute is a new array
+        # object at every access).
+        self._lead_half = self._lead - 0.5
+        self._set_point = np.zeros(model.nv)
+        self._qpos, self._ctrl = self.data.qpos, self.data.ctrl
+        self._qfrc_applied = self.data.qfrc_applied
+        self._acc_scale = self._feedforward / self.control_dt**2
 
     @property
     def time(self) -> float:
@@ -121,22 +128,24 @@ class Simulation:
         # blocked arm cannot wind it up.
         q_ref = self._q_ref
         q_ref += dq
-        lead = q_ref - self.data.qpos
+        lead = q_ref - self._qpos
         max_lead = self._max_lead
-        if np.abs(lead).max() > max_lead:  # rare: only a blocked arm gets here
+        if max(map(abs, lead.tolist())) > max_lead:  # rare: only a blocked arm gets here
             np.clip(lead, -max_lead, max_lead, out=lead)
-            q_ref[:] = self.data.qpos + lead
+            q_ref[:] = self._qpos + lead
         # Set point at mid-period: moving exactly at Δq/Δt, the position error averages to zero.
-        self.data.ctrl[:] = q_ref + dq * (self._lead - 0.5)
+        set_point = self._set_point
+        np.multiply(dq, self._lead_half, out=set_point)
+        np.add(q_ref, set_point, out=self._ctrl)
         if self._feedforward and not self._probe_touches():
             # Inertia feed-forward: the torque M(q)·q̈_ref that gives the reference's change of
             # speed over this period, so the PD only corrects what the model gets wrong.
             acc = self._acc
             np.subtract(dq, self._dq_prev, out=acc)
-            acc *= self._feedforward / self.control_dt**2
-            mujoco.mj_mulM(self.model, self.data, self.data.qfrc_applied, acc)
+            acc *= self._acc_scale
+            mujoco.mj_mulM(self.model, self.data, self._qfrc_applied, acc)
         elif self._feedforward:
-            self.data.qfrc_applied[:] = 0.0
+            self._qfrc_applied[:] = 0.0
         self._dq_prev[:] = dq
         mujoco.mj_step(self.model, self.data, nstep=self.substeps)
         self._contact_force = None
