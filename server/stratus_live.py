@@ -1,7 +1,7 @@
 """Reconstructing the live session's STRATUS sweep: the panel's button and the HTTP API share it.
 
 The running session's trace comes over from the simulation thread (`SimulationRunner.
-recorded_trace`: a view of the recorder's rows, nothing more on that thread); the request is built
+recorded_trace`: views of the recorder's blocks, nothing more on that thread); the request is built
 here, on the caller's thread, and reconstructed in the process-wide worker
 (`app.stratus_sa.jobs.shared_jobs`: one niced process, so the 500 Hz loop keeps its core).
 
