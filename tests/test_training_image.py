@@ -6,6 +6,7 @@ reconstruction is cached by the code itself (in the process and in the store).
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import sqlite3
 import threading
@@ -29,7 +30,7 @@ from app.training.images import (
 )
 from app.training.migrations import MIGRATIONS, apply_migrations
 from app.training.plan import exercise_plan
-from app.training.report import report_html
+from app.training.report import report_document, report_html, report_png
 from app.training.scoring import IMAGE_TERMS, score_attempt
 from app.training.store import Attempt, TrainingStore
 
@@ -151,6 +152,18 @@ def test_the_report_shows_both_images_with_their_numbers(
         assert f"{record.measures['peak_ratio']:.3f}" in section
         assert "Pending" not in page
         assert "image_width_gain" in page and "image_peak" in page
+
+
+def test_the_printable_report_draws_both_images_too(store: TrainingStore, guided: Attempt):
+    data = report_data(store, guided.id, frames=1)
+
+    def pictures(figure: object) -> int:
+        return sum(len(ax.images) for ax in figure.axes)  # type: ignore[attr-defined]
+
+    with_image = pictures(report_document(data))
+    without = pictures(report_document(dataclasses.replace(data, image=None)))
+    assert with_image == without + 2
+    assert report_png(data).startswith(b"\x89PNG")
 
 
 def test_a_failing_reconstruction_is_recorded_and_scores_zero_not_raised(store: TrainingStore):

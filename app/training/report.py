@@ -339,11 +339,13 @@ def report_document(data: ReportData) -> Figure:
     Header (title, total, facts), the score breakdown as a table (points of each term's
     maximum), the path from above against the plan, the path error [mm] against time [s] with
     the tolerance band, the contact force [N] against time with the comfortable 2–15 N band
-    and the 20 N warning line, and a strip of B-mode frames. Drawn on its own Figure (no
+    and the 20 N warning line, a strip of B-mode frames and, for a STRATUS attempt, its
+    single-pose and synthetic-aperture images with their numbers. Drawn on its own Figure (no
     pyplot state): safe to make on any thread.
     """
     figure = Figure(figsize=A4_INCHES, layout="constrained")
-    grid = figure.add_gridspec(5, 2, height_ratios=[0.8, 2.4, 1.6, 1.6, 1.5])
+    ratios = [0.8, 2.4, 1.6, 1.6, 1.5] + ([1.8] if data.image is not None else [])
+    grid = figure.add_gridspec(len(ratios), 2, height_ratios=ratios)
     _draw_header(figure.add_subplot(grid[0, :]), data)
     _draw_score_table(figure.add_subplot(grid[1, 0]), data)
     path = figure.add_subplot(grid[1, 1])
@@ -356,7 +358,32 @@ def report_document(data: ReportData) -> Figure:
     _draw_force(force, data)
     force.set_title("contact force", fontsize=10, loc="left")
     _draw_frames(figure, grid[4, :], data)
+    if data.image is not None:
+        _draw_image_section(figure, grid[5, :], data.image)
     return figure
+
+
+def _draw_image_section(figure: Figure, spec: SubplotSpec, image: ImageSection) -> None:
+    """The single-pose and synthetic-aperture images side by side (done), or why not."""
+    pictures = [png for png in (image.single_png, image.synthetic_png) if png is not None]
+    if image.state != "done" or not pictures:
+        ax = figure.add_subplot(spec)
+        ax.set_axis_off()
+        ax.set_title("synthetic-aperture image of the wire", fontsize=10, loc="left")
+        why = "pending: being reconstructed" if image.state == "pending" else image.error
+        ax.text(0.0, 0.5, f"No image: {why or 'none'}.", fontsize=10)
+        return
+    grid = spec.subgridspec(1, len(pictures) + 1, width_ratios=[1.0] * len(pictures) + [0.9])
+    for i, png in enumerate(pictures):
+        ax = figure.add_subplot(grid[0, i])
+        ax.imshow(np.asarray(Image.open(io.BytesIO(png)).convert("RGB")))
+        ax.set_axis_off()
+        if i == 0:
+            ax.set_title("synthetic-aperture image of the wire", fontsize=10, loc="left")
+    ax = figure.add_subplot(grid[0, len(pictures)])
+    ax.set_axis_off()
+    lines = "\n".join(f"{label}: {value}" for label, value in image.rows)
+    ax.text(0.0, 0.5, lines, fontsize=7, va="center")
 
 
 def report_png(data: ReportData) -> bytes:
