@@ -202,9 +202,11 @@ class Controller:
 
     Speed (issue 12): a step is a few dozen small numpy and MuJoCo calls, each costing about a
     microsecond of call overhead, more than its arithmetic. So every array is preallocated and
-    written in place (`out=`), the objective is one Gram product of the weighted, rotated
-    [J | Δx_d] (`_objective`), the fixture rows are one stack refilled in place (`RowStack`),
-    and three-element arithmetic is done on Python floats.
+    written in place (`out=`), with its views made once; the fixture rows are one stack refilled
+    in place (`RowStack`), whose head rows hold the objective's M = W·blockdiag(Rᵀ, Rᵀ), so that
+    one product with J gives both the rows on Δq and MJ (`_objective`); small products are
+    MuJoCo's (`mju_mulMatTMat`, `mju_mulMatVec`, `mju_cholFactor`: cheaper calls than numpy's
+    or LAPACK's); and three-element arithmetic is done on Python floats.
     """
 
     def __init__(
@@ -236,25 +238,20 @@ class Controller:
         self._jacobian_buffers: dict[str, np.ndarray] = {}
         self._site_ids: dict[str, int] = {}
         self._frame_views: dict[int, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
-        # The objective's workspace (see `_objective`): X = [J | Δx_d] in two 3-row blocks,
-        # both rotated by Rᵀ and weighted, then G = YᵀY gives H and f at once.
-        # Views into them are made here once: making a view costs as much as a small product.
+        # The objective's workspace (see `_objective`). Views into the buffers are made here
+        # once: making a view costs as much as a small product.
         self._dx = np.zeros(6)
-        self._dp, self._rotvec, self._dx_blocks = self._dx[:3], self._dx[3:], self._dx.reshape(2, 3)
-        self._X = np.zeros((2, 3, nv + 1))
-        self._X_J, self._X_dx = self._X[:, :, :nv], self._X[:, :, nv]
-        self._Rt = np.zeros((2, 3, 3))
-        self._Y = np.zeros((2, 3, nv + 1))
-        self._Y_rows = self._Y.reshape(6, nv + 1)
-        self._G = np.zeros((nv + 1, nv + 1))
-        self._G_H, self._G_f = self._G[:nv, :nv], self._G[:nv, nv]
+        self._dp, self._rotvec = self._dx[:3], self._dx[3:]
+        self._neg_dx = np.zeros(6)
+        self._residual = np.zeros(6)
+        self._head: np.ndarray | None = None  # the stack's head rows, and their blocks' view
+        self._head_blocks = np.zeros((2, 3, 3))
         self._H = np.zeros((nv, nv))
         self._f = np.zeros(nv)
         self._JtJ = np.zeros((nv, nv))
         # The tip's Jacobian buffer, with its halves and blocks as views.
         self._J = np.zeros((6, nv))
         self._J_halves = (self._J[:3], self._J[3:])
-        self._J_blocks = self._J.reshape(2, 3, nv)
         self._jacobian_buffers[frame] = self._J
         self._frame_id = site_id(model, frame)
         self._qpos: dict[int, np.ndarray] = {}
@@ -283,7 +280,7 @@ class Controller:
         self._box_step = math.nan  # the step the two clips above hold
         self._change = np.zeros((2, 1))
         self._window = np.zeros((2, nv))
-        self._stack = RowStack(nv, frame)
+        self._stack = RowStack(nv, frame, head=6)
         for fixture in self.fixtures:
             self._site_ids[fixture.frame] = site_id(model, fixture.frame)
 
@@ -391,39 +388,50 @@ class Controller:
         p, _ = self._pose(self._lin, self.frame)
         return p + dp, rotate_world(tip_wxyz, rotvec)
 
-    def _objective(self, position: np.ndarray, wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(H, f) of ½ΔqᵀHΔq + fᵀΔq for ‖W (J Δq − Δx_d)‖² + λ‖Δq‖².
-
-        The residual is expressed in the probe-tip frame (so W weighs lateral, elevational and
-        axial motion), J is the tip's world-frame Jacobian, shared with the fixture rows.
-        With Y = W·blockdiag(Rᵀ, Rᵀ)·[J | Δx_d] (world-frame motion → weighted probe-frame
-        residual), G = YᵀY holds H = (WJ)ᵀWJ in its first nv columns and −f in its last: one
-        product instead of three. H and f are the controller's buffers.
-        """
-        prm = self.params
+    def _tip_task(self, position: np.ndarray, wxyz: np.ndarray) -> None:
+        """This cycle's Δx_d (`_spring_step`) and the tip's world-frame Jacobian J."""
         self._spring_step(position, wxyz)
-        R = self._lin_tip[1]
-        # The tip's Jacobian, into its own buffer (shared with the rows via frame_jacobian).
-        J = self._J
+        # Into its own buffer, shared with the rows through frame_jacobian.
         mujoco.mj_jacSite(self.model, self._lin.data, *self._J_halves, self._frame_id)
-        self._jacobians[self.frame] = J
-        nv = self.model.nv
+        self._jacobians[self.frame] = self._J
+
+    def _weighted_rotation(self, head: np.ndarray) -> None:
+        """Write M = W·blockdiag(Rᵀ, Rᵀ) (world-frame motion → weighted probe-frame residual)
+        into the stack's head rows: `RowStack.fill` then gives MJ with the fixtures' rows."""
+        prm = self.params
         if prm.weights != self._weights:
             self._w = np.asarray(prm.weights, dtype=float).reshape(2, 3, 1)
             self._weights = prm.weights
-        self._X_J[...] = self._J_blocks
-        self._X_dx[...] = self._dx_blocks
-        self._Rt[...] = R.T
-        Y = self._Y
-        np.matmul(self._Rt, self._X, out=Y)
-        np.multiply(Y, self._w, out=Y)
-        mujoco.mju_mulMatTMat(self._G, self._Y_rows, self._Y_rows)  # G = YᵀY
+        if head is not self._head:  # a new stack: its two diagonal 3×3 blocks as one view
+            rows, cols = head.strides
+            self._head = head
+            self._head_blocks = np.lib.stride_tricks.as_strided(
+                head, shape=(2, 3, 3), strides=(3 * rows + 3 * cols, rows, cols)
+            )
+        np.multiply(self._lin_tip[1].T, self._w, out=self._head_blocks)
+
+    def _objective(self) -> tuple[np.ndarray, np.ndarray]:
+        """(H, f) of ½ΔqᵀHΔq + fᵀΔq for ‖W (J Δq − Δx_d)‖² + λ‖Δq‖² (after `RowStack.fill`).
+
+        The residual is expressed in the probe-tip frame (so W weighs lateral, elevational and
+        axial motion), J is the tip's world-frame Jacobian, shared with the fixture rows.
+        With M = W·blockdiag(Rᵀ, Rᵀ) and Y = MJ (the stack's head product):
+        H = YᵀY + λI and f = −Yᵀ M Δx_d. H and f are the controller's buffers.
+        """
+        prm = self.params
+        stack = self._stack
+        Y = stack.head_product
+        J = self._J
+        nv = self.model.nv
         H, f = self._H, self._f
+        np.negative(self._dx, out=self._neg_dx)
+        np.matmul(stack.head, self._neg_dx, out=self._residual)  # −M Δx_d
+        mujoco.mju_mulMatTVec(f, Y, self._residual)
+        mujoco.mju_mulMatTMat(H, Y, Y)
         if prm.damping != self._damping:
             self._damping_eye = prm.damping * np.eye(nv)
             self._damping = prm.damping
-        np.add(self._G_H, self._damping_eye, out=H)
-        np.negative(self._G_f, out=f)
+        H += self._damping_eye
         self._singular_value = math.inf
         if prm.singularity_damping > 0.0:
             # σ_min(J)² is the smallest eigenvalue of JᵀJ (J, not W·J: a zero weight, an axis
@@ -556,19 +564,22 @@ class Controller:
         if q_predicted is not None:
             self._kinematics(self._predicted, q_lin)
         self._jacobians.clear()
-        H, f = self._objective(target_position, target_wxyz)
+        self._tip_task(target_position, target_wxyz)
         if q_predicted is not None:  # the measured tip's orientation, for `tip_wxyz`
             mujoco.mju_mat2Quat(self._tip_wxyz, self.frame_pose(self.frame)[1].reshape(9))
         stack = self._stack
         stack.sync(self.fixtures, self._lin_pose)
+        self._weighted_rotation(stack.head)
         self._joint_box(q_lin, dq_previous)
         prm = self.params
+        # One product: the fixtures' rows on Δq and the objective's MJ.
         stack.fill(
             self._lin_pose,
             self.frame_jacobian,
             approach=prm.approach_fraction,
             recovery=prm.recovery_speed * prm.dt,
         )
+        H, f = self._objective()
         errors, violations = self._fixture_errors()
         return self._solve(H, f, errors, violations)
 
@@ -623,7 +634,10 @@ class Controller:
         shortfalls: dict[str, float] = {}
         yielded: tuple[tuple[str, str], ...] = ()
         if stack.slots:
-            short = (h_rows - A @ dq).tolist()
+            product = stack.short
+            mujoco.mju_mulMatVec(product, A, dq)  # A Δq; MuJoCo's call is the cheapest here
+            np.subtract(h_rows, product, out=product)
+            short = product.tolist()
             # daqp's working set: rows with a non-zero multiplier are at their bound.
             lam = info["lam"]
             # (None of these rows' multipliers after a fallback, or when stage 1's answer is kept.)
@@ -648,17 +662,18 @@ class Controller:
                 # The QP met every row, but the measured tip is outside a tolerance (a
                 # violation being recovered, or the servo past the wall): not "optimal".
                 status = "relaxed"
+        # Positional: a NamedTuple built from keywords costs three times as much.
         return StepResult(
-            dq=dq,
-            status=status,
-            errors=errors,
-            violations=violations,
-            active=active,
-            solve_time=solve_time,
-            iterations=iterations,
-            shortfalls=shortfalls,
-            yielded=yielded,
-            singular_value=self._singular_value,
+            dq,
+            status,
+            errors,
+            violations,
+            active,
+            solve_time,
+            iterations,
+            shortfalls,
+            yielded,
+            self._singular_value,
         )
 
     def _contradictory_safety(

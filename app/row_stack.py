@@ -66,6 +66,11 @@ class Slot:
 class RowStack:
     """Preallocated daqp arrays for nv simple bounds and the fixtures' rows.
 
+    Args:
+        nv: Number of joints.
+        frame: The controller's frame (its rows share one product).
+        head: Rows of the caller's own multiplied with the frame's Jacobian in the same product.
+
     Attributes:
         slots: The enabled fixtures in row order.
         m: Number of rows.
@@ -75,12 +80,16 @@ class RowStack:
         H: ``(m, 6)`` the rows on the frames' increments.
         h: ``(m,)``, a view of the lower bounds of the rows.
         A: ``(m, nv)`` the rows on Δq.
+        head: ``(head, 6)`` rows of the caller's, on the controller's frame, stacked above H
+            (reallocated with the stack: write them after `sync`, before `fill`).
+        head_product: ``(head, nv)``, head times the frame's Jacobian, computed by `fill`.
         safety: ``(m,)`` boolean mask of the safety rows.
     """
 
-    def __init__(self, nv: int, frame: str) -> None:
+    def __init__(self, nv: int, frame: str, *, head: int = 0) -> None:
         self.nv = nv
         self.frame = frame
+        self.head_rows = head
         self._signature: list[tuple[Fixture, bool, int, str]] = []
         # Rows already computed by a rebuild this cycle (slot index → (H, h)): a fixture's
         # rows() may keep state (a closest-point search), so it is never called twice a cycle.
@@ -102,8 +111,15 @@ class RowStack:
         self.box = self.bounds[:, :nv]  # (2, nv): upper, lower of the joint box
         self.box_upper, self.box_lower = self.box[0], self.box[1]
         self.h = self.bounds[1, nv:]
-        self.H = np.zeros((m, 6))
-        self.A = np.zeros((m, nv))
+        # The caller's `head` rows sit on top of the fixtures' rows, so that one product with
+        # the frame's Jacobian gives both (the controller's weighted, rotated objective rows).
+        self._L = np.zeros((self.head_rows + m, 6))
+        self.head, self.H = self._L[: self.head_rows], self._L[self.head_rows :]
+        self._products = np.zeros((self.head_rows + m, nv))
+        self.head_product, self.A = (
+            self._products[: self.head_rows],
+            self._products[self.head_rows :],
+        )
         self.c = np.zeros(m)
         self.safety = np.zeros(m, dtype=bool)
         self.sense = np.zeros(nv + m, dtype=np.int32)
@@ -120,6 +136,7 @@ class RowStack:
         self._H3 = self.H[:, :3]
         self.frames = sorted({slot.fixture.frame for slot in slots} - {self.frame})
         self._work = np.empty(m)
+        self.short = np.empty(m)  # the caller's workspace for h − A Δq
         # Every cycle's work per slot, bound once to its rows (views made here, not per cycle).
         self._kernels: list[tuple[str, RowKernel]] = []
         for slot in slots:
@@ -218,7 +235,7 @@ class RowStack:
         else:
             for frame, kernel in self._kernels:
                 kernel(*pose(frame))
-        np.matmul(H, jacobian(self.frame), out=self.A)
+        np.matmul(self._L, jacobian(self.frame), out=self._products)  # head and rows at once
         for frame, runs in self._runs:  # rows on other frames: their own Jacobian
             J = jacobian(frame)
             for rows in runs:
