@@ -20,6 +20,9 @@
   count, scatterers and image grid it used. Target ≤ 10 s (issue 11). What is reused and what is
   skipped is in `app.stratus_sa.reconstruct`'s docstring.
 - realtime_factor: simulated time / wall time of a whole headless `stratus_line` run at 500 Hz.
+- study_runs_per_s: a 100-run study (`app.study`: stratus_line, 2 s of simulated time each, one
+  factor of 100 gains) on a process pool of every CPU, from its start to its Parquet file (10
+  runs with --quick); `study` has its wall time, workers and runs per second per core.
 - realtime_factor_during_reconstruction (full runs only): the same headless `stratus_line`
   steps, flat out, while `shared_jobs()`'s worker process (niced) reconstructs a recorded
   `stratus_line` sweep, timed while the job runs (at most FLAT_OUT_WALL_S); `loop_during_
@@ -305,6 +308,40 @@ def bench_stratus_reconstruction() -> dict[str, Any]:
     }
 
 
+def bench_study(*, runs: int) -> dict[str, Any]:
+    """Runs per second of a `runs`-run study (stratus_line, 2 s each) on every CPU's process."""
+    import tempfile
+    from pathlib import Path
+
+    from .study import parse_study, run_study
+
+    gains = [5.0 + 0.25 * i for i in range(runs)]
+    spec = parse_study(
+        {
+            "exercise": "stratus_line",
+            "seeds": 1,
+            "seconds": 2.0,
+            "factors": {"controller.gain": gains},
+        },
+        "bench study",
+    )
+    workers = os.cpu_count() or 1
+    with tempfile.TemporaryDirectory(prefix="scanguide-bench-study-") as folder:
+        t0 = time.perf_counter()
+        rows = run_study(spec, Path(folder), workers=workers, progress=False)
+        seconds = time.perf_counter() - t0
+    failed = sum(row["status"] != "ok" for row in rows)
+    return {
+        "runs": len(rows),
+        "failed": failed,
+        "seconds_each": 2.0,
+        "workers": workers,
+        "wall_s": seconds,
+        "runs_per_s": len(rows) / seconds,
+        "runs_per_s_per_core": len(rows) / seconds / workers,
+    }
+
+
 def run_benchmarks(*, quick: bool = False) -> dict[str, Any]:
     """Run every benchmark and return one JSON-able dict."""
     result: dict[str, Any] = {
@@ -323,6 +360,9 @@ def run_benchmarks(*, quick: bool = False) -> dict[str, Any]:
     result["realtime_factor"] = bench_realtime("stratus_line")
     result["realtime_factor_stratus_force"] = bench_realtime("stratus_force")
     result["bmode_300x200_ms"] = bench_bmode(repeats=30 if quick else 300)
+    study = bench_study(runs=10 if quick else 100)
+    result["study_runs_per_s"] = study.pop("runs_per_s")
+    result["study"] = study
     if not quick:
         result["stratus_reconstruction_s"] = bench_stratus_reconstruction()
         loop = bench_realtime_during_reconstruction()
