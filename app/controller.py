@@ -266,6 +266,10 @@ class Controller:
             for c in (self.configuration, self._predicted)
         }
         self._lin_tip = self._tip_views[id(self.configuration)]
+        # Each workspace's site views by frame (filled by `_pose`).
+        self._measured_views = self._frame_views.setdefault(id(self.configuration), {})
+        self._predicted_views = self._frame_views.setdefault(id(self._predicted), {})
+        self._lin_views = self._measured_views
         self._shifted = np.zeros((nv, nv))
         self._weights: tuple[float, ...] = ()
         self._w = np.ones((2, 3, 1))
@@ -295,7 +299,8 @@ class Controller:
 
         Read-only views into the kinematics workspace, refreshed by every `step`.
         """
-        return self._pose(self.configuration, frame)
+        views = self._measured_views.get(frame)
+        return views if views is not None else self._pose(self.configuration, frame)
 
     def _pose(self, configuration: mink.Configuration, frame: str) -> tuple[np.ndarray, np.ndarray]:
         """Views of a site's (position [m], rotation matrix) in one kinematics workspace."""
@@ -314,10 +319,12 @@ class Controller:
         self._lin = self._predicted if predicted else self.configuration
         self._lin_wxyz = self._predicted_wxyz if predicted else self._tip_wxyz
         self._lin_tip = self._tip_views[id(self._lin)]
+        self._lin_views = self._predicted_views if predicted else self._measured_views
 
     def _lin_pose(self, frame: str) -> tuple[np.ndarray, np.ndarray]:
         """A site's pose where this step linearises."""
-        return self._pose(self._lin, frame)
+        views = self._lin_views.get(frame)
+        return views if views is not None else self._pose(self._lin, frame)
 
     def frame_jacobian(self, frame: str) -> np.ndarray:
         """World-frame 6×nv Jacobian [∂p; ∂α] of a site where the last step linearised.
@@ -494,11 +501,13 @@ class Controller:
         errors: dict[str, float] = {}
         violations: dict[str, float] = {}
         outside = False
-        measured = self.configuration
+        views = self._measured_views
         for slot in self._stack.slots:
             fixture = slot.fixture
-            p, R = self._pose(measured, fixture.frame)
-            err = fixture.error(p, R)
+            pose = views.get(fixture.frame)
+            if pose is None:
+                pose = self._pose(self.configuration, fixture.frame)
+            err = fixture.error(*pose)
             tolerance = fixture.tolerance
             errors[fixture.name] = err
             violations[fixture.name] = err - tolerance if err > tolerance else 0.0
@@ -642,7 +651,7 @@ class Controller:
             lam = info["lam"]
             # (None of these rows' multipliers after a fallback, or when stage 1's answer is kept.)
             has_rows = m and len(lam) == nv + m
-            multipliers = lam[nv:].tolist() if has_rows else [0.0] * len(short)
+            multipliers = lam.tolist()[nv:] if has_rows else [0.0] * len(short)
             active_names, short_guidance, active_safety = [], [], []
             for name, start, stop, is_safety in stack.owners:
                 worst = max(short[start:stop], default=0.0)
@@ -657,7 +666,8 @@ class Controller:
                     elif status == "optimal":
                         status = "relaxed"
             active = tuple(active_names)
-            yielded = tuple((g, s) for g in short_guidance for s in active_safety)
+            if short_guidance and active_safety:
+                yielded = tuple((g, s) for g in short_guidance for s in active_safety)
             if status == "optimal" and self._measured_outside:
                 # The QP met every row, but the measured tip is outside a tolerance (a
                 # violation being recovered, or the servo past the wall): not "optimal".
