@@ -10,8 +10,9 @@ A STRATUS attempt's image terms (`app.training.images`) are reconstructed here, 
 simulation: a station (or the server's own simulation thread) finishes the attempt with them
 *pending*, and this router hands them to an `ImageScorer`, which runs the reconstruction in the
 server's one reconstruction worker process (`app.stratus_sa.jobs.shared_jobs`) and rescores the
-attempt when it is done. The report shows them pending (and reloads itself) until then; a
-report of an attempt still pending with nothing under way (the server restarted) queues it.
+attempt when it is done. The report shows them pending until then. Images left pending when the
+server last stopped are queued when the router is made (and again by their report or
+``GET .../image``, should one be dropped).
 """
 
 from __future__ import annotations
@@ -229,6 +230,8 @@ def training_router(
     router = APIRouter()
     plan = load_plan(PLAN)
     scorer = ImageScorer(store) if images is None else images
+    for pending in store.pending_images():  # left pending when this server last stopped
+        scorer.submit(pending)
 
     @router.post("/api/trainees", status_code=201, responses=COMMAND_RESPONSES)
     def add_trainee(body: TraineeRequest) -> TraineeOut:

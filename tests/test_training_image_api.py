@@ -10,15 +10,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from app.runtime import SimulationRunner
+from app.session import Session
 from app.stratus_sa.jobs import ReconstructionJobs
+from app.training.attempts import AttemptRecording, trainee_id_for
 from app.training.images import ImageScorer
 from app.training.scoring import IMAGE_TERMS
-from app.training.store import TrainingStore
+from app.training.store import Attempt, TrainingStore
 from server.api import create_app
 from server.api_training import training_router
+from server.replays import ReplayPool
+from server.stations import SharedRunnerHost
 
 HEADERS = {"X-Scanguide-Session": "trainer"}
 
@@ -93,26 +98,26 @@ def test_a_finished_stratus_attempt_is_rescored_with_its_image_off_the_simulatio
     assert "Pending" not in page
 
 
-def test_a_report_of_a_pending_attempt_queues_its_image(tmp_path: Path) -> None:
-    """A pending image with nothing under way (the server restarted) is queued by its report."""
-    from app.session import Session
-    from app.training.attempts import AttemptRecording, trainee_id_for
-    from server.replays import ReplayPool
-    from server.stations import SharedRunnerHost
-
-    store = TrainingStore(tmp_path / "records.db")
+def _pending_attempt(store: TrainingStore, name: str) -> Attempt:
+    """1.5 s of stratus_line (the probe never reaches the wire), finished with its image
+    left pending."""
     session = Session.load("stratus_line")
-    recording = AttemptRecording(store, session, trainee_id=trainee_id_for(store, "Bo"))
-    for _ in range(int(round(1.5 / session.sim.control_dt))):  # never reaches the wire
+    recording = AttemptRecording(store, session, trainee_id=trainee_id_for(store, name))
+    for _ in range(int(round(1.5 / session.sim.control_dt))):
         session.step()
         recording.after_step()
-    attempt = recording.finish(image="later")
-    assert store.pending_images() == [attempt.id]
+    return recording.finish(image="later")
+
+
+def test_pending_images_are_queued_by_a_new_router_and_by_their_report(tmp_path: Path) -> None:
+    """Images left pending (the server stopped) are queued when the router is made; one that
+    is pending with nothing under way is queued by its report."""
+    store = TrainingStore(tmp_path / "records.db")
+    before = _pending_attempt(store, "Bo")
+    assert store.pending_images() == [before.id]
     jobs = ReconstructionJobs()
     scorer = ImageScorer(store, jobs=jobs)
     runner = SimulationRunner("free")
-    from fastapi import FastAPI
-
     app = FastAPI()
     app.include_router(
         training_router(
@@ -120,15 +125,21 @@ def test_a_report_of_a_pending_attempt_queues_its_image(tmp_path: Path) -> None:
         )
     )
     try:
+        scorer.wait(before.id, timeout=120)  # queued by the router: nobody else asked
+        image = store.attempt_image(before.id)
+        assert image is not None and image.state == "failed" and "of the wire" in image.error
+        after = _pending_attempt(store, "Cy")
         with TestClient(app, base_url="http://127.0.0.1:8000") as c:
-            assert "Pending" in c.get(f"/attempts/{attempt.id}").text
-            scorer.wait(attempt.id, timeout=120)
-            image = c.get(f"/api/attempts/{attempt.id}/image").json()
-            assert image["state"] == "failed" and "of the wire" in image["error"]
-            assert "No image:" in c.get(f"/attempts/{attempt.id}").text
-            assert c.get(f"/api/attempts/{attempt.id}/image/single.png").status_code == 404
-        score = store.attempt(attempt.id).score
-        assert score is not None and score["pending"] is False
+            assert "Pending" in c.get(f"/attempts/{after.id}").text
+            scorer.wait(after.id, timeout=120)
+            image_json = c.get(f"/api/attempts/{after.id}/image").json()
+            assert image_json["state"] == "failed" and "of the wire" in image_json["error"]
+            assert "No image:" in c.get(f"/attempts/{after.id}").text
+            assert c.get(f"/api/attempts/{after.id}/image/single.png").status_code == 404
+        for attempt in (before, after):
+            score = store.attempt(attempt.id).score
+            assert score is not None and score["pending"] is False
+        assert store.pending_images() == []
     finally:
         jobs.close()
         store.close()
