@@ -109,9 +109,9 @@ class FixtureParams(BaseModel):
 
     Which keys a fixture takes: point: point, eps, n, m; line: point, direction, eps, n;
     direction: direction, eps, n, axis; rcm: point, eps, n, axis; plane: point, normal, mode,
-    eps; curve: points, eps, n, degree, offset; surface: shape, point, direction, radius, eps,
-    depth; surface_normal: shape, point, direction, radius, eps, n, axis; and every type:
-    priority.
+    eps; curve: points, eps, n, degree, offset, curvature_fraction, lookahead; surface: shape,
+    point, direction, radius, eps, depth; surface_normal: shape, point, direction, radius, eps,
+    n, axis; and every type: priority.
 
     Reads as a mapping of the keys the client sent (``**params`` gives exactly those), so that
     ``{"eps": null}`` (a plane without a slab) differs from leaving ``eps`` out.
@@ -151,6 +151,14 @@ class FixtureParams(BaseModel):
         default=None, description="B-spline degree, 1 to 5"
     )
     offset: Position | None = Field(default=None, description="curve offset, m")
+    curvature_fraction: Annotated[Real, Field(ge=0.0, le=1.0)] | None = Field(
+        default=None,
+        description="curve: cap the tube's radius at this fraction of the local radius of"
+        " curvature, in [0, 1] (0: off, the paper's constant ε)",
+    )
+    lookahead: Annotated[Real, Field(ge=0.0, le=WORKSPACE_BOUND)] | None = Field(
+        default=None, description="curve: arc length ahead and behind for that cap, m"
+    )
     shape: Literal["plane", "cylinder"] | None = Field(default=None, description="skin shape")
     radius: Annotated[Real, Field(gt=0.0, le=WORKSPACE_BOUND)] | None = Field(
         default=None, description="cylinder radius, m"
