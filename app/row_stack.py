@@ -10,7 +10,8 @@ which rows, their priorities, the daqp senses) is computed only when the fixture
 - rows that are affine in the frame position (`Fixture.affine_rows`: lines, planes, points) keep
   their constant ``H`` in the stack; all of them on the controller's frame get their ``h`` from
   one product, ``h = c − H[:, :3] p``;
-- every other fixture writes its rows in place (`Fixture.rows_into`);
+- every other fixture writes its rows in place, through a kernel bound once to its slice
+  (`Fixture.bind_rows`);
 - ``A = H J`` is one product per frame (one in all when every fixture is on the tip).
 
 The numbers are those of `Fixture.rows` (tests/test_speed_rows.py).
