@@ -10,22 +10,39 @@ viser's world (z up) to three.js's (y up), so world points go through `root.loca
 
 from __future__ import annotations
 
+import contextlib
 import io
 import math
 import socket
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from playwright.sync_api import ConsoleMessage, Frame, Page
+from playwright.sync_api import ConsoleMessage, Frame, Page, sync_playwright
 from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 
 # Chromium, its flags and free ports are shared with the benchmark (server/bench.py).
 from server.browser import CHROMIUM, CHROMIUM_ARGS, free_port, launch_chromium  # noqa: E402, F401
 
 VIEWPORT = {"width": 1280, "height": 800}
+
+
+@contextlib.contextmanager
+def open_page(url: str, ready: Callable[[Page], Any]) -> Iterator[Page]:
+    """A Chromium page (VIEWPORT, 30 s timeouts) at `url`, once `ready(page)` has returned."""
+    with sync_playwright() as playwright:
+        browser = launch_chromium(playwright)
+        try:
+            page = browser.new_page(viewport=VIEWPORT)
+            page.set_default_timeout(30_000)
+            page.goto(url)
+            ready(page)
+            yield page
+        finally:
+            browser.close()
+
 
 #: Fraction of the gizmo scale at which an arrow is grabbed: on the arrow's cone (0.8..1.0), clear
 #: of the rotation arcs, which touch each arrow at 0.65 and of the plane sliders (<0.36).

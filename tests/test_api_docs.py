@@ -12,6 +12,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
+from runner_helpers import started
 
 from app.runtime import SimulationRunner
 from app.training.store import Attempt, TrainingStore
@@ -28,10 +29,8 @@ REMOTE = {"Host": "192.168.1.20:8000"}
 
 @pytest.fixture(scope="module")
 def runner() -> Iterator[SimulationRunner]:
-    runner = SimulationRunner("stratus_line")
-    runner.start()
-    yield runner
-    runner.stop()
+    with started("stratus_line") as runner:
+        yield runner
 
 
 @pytest.fixture(scope="module")

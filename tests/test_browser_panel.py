@@ -14,8 +14,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from browser_helpers import PAGE_IMAGES_JS, VIEWPORT, launch_chromium
-from playwright.sync_api import Locator, Page, sync_playwright
+from browser_helpers import PAGE_IMAGES_JS, open_page
+from playwright.sync_api import Locator, Page
 
 from app.exercise import DEFAULT_EXERCISE
 from app.runtime import SimulationRunner, Snapshot
@@ -34,16 +34,11 @@ def app() -> Iterator[ViserApp]:
 
 @pytest.fixture(scope="module")
 def page(app: ViserApp) -> Iterator[Page]:
-    with sync_playwright() as playwright:
-        browser = launch_chromium(playwright)
-        try:
-            page = browser.new_page(viewport=VIEWPORT)
-            page.set_default_timeout(30_000)
-            page.goto(app.url)
-            page.get_by_text("skin_contact eps (mm)").first.wait_for()
-            yield page
-        finally:
-            browser.close()
+    def ready(page: Page) -> None:
+        page.get_by_text("skin_contact eps (mm)").first.wait_for()
+
+    with open_page(app.url, ready) as page:
+        yield page
 
 
 def number_box(page: Page, label: str) -> Locator:

@@ -8,8 +8,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from browser_helpers import VIEWPORT, launch_chromium
-from playwright.sync_api import Page, sync_playwright
+from browser_helpers import open_page
+from playwright.sync_api import Page
 
 from server.viser_app import ViserApp, running_view
 from server.viser_stratus import BUTTON
@@ -33,16 +33,8 @@ def app() -> Iterator[ViserApp]:
 
 @pytest.fixture(scope="module")
 def page(app: ViserApp) -> Iterator[Page]:
-    with sync_playwright() as playwright:
-        browser = launch_chromium(playwright)
-        try:
-            page = browser.new_page(viewport=VIEWPORT)
-            page.set_default_timeout(30_000)
-            page.goto(app.url)
-            page.get_by_role("button", name=BUTTON).wait_for()
-            yield page
-        finally:
-            browser.close()
+    with open_page(app.url, lambda p: p.get_by_role("button", name=BUTTON).wait_for()) as page:
+        yield page
 
 
 def test_reconstruct_sweep_shows_progress_then_both_images_and_the_widths(

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import httpx
 import pytest
 import uvicorn
+from runner_helpers import started
 
 from app.runtime import SimulationRunner
 from app.training.store import TrainingStore
@@ -161,10 +162,8 @@ def best_of(attempt, label: str) -> float:  # type: ignore[no-untyped-def]
 
 @pytest.fixture(scope="module")
 def runner() -> Iterator[SimulationRunner]:
-    runner = SimulationRunner("stratus_line")
-    runner.start()
-    yield runner
-    runner.stop()
+    with started("stratus_line") as runner:
+        yield runner
 
 
 @pytest.fixture(scope="module")

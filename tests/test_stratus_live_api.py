@@ -5,6 +5,7 @@ from collections.abc import Iterator
 
 import pytest
 from fastapi.testclient import TestClient
+from runner_helpers import started
 
 from app.runtime import SimulationRunner
 from server.api import create_app
@@ -17,10 +18,8 @@ SWEPT_S = 7.5
 
 @pytest.fixture(scope="module")
 def runner() -> Iterator[SimulationRunner]:
-    runner = SimulationRunner("stratus_line")
-    runner.start()
-    yield runner
-    runner.stop()
+    with started("stratus_line") as runner:
+        yield runner
 
 
 @pytest.fixture(scope="module")

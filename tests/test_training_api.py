@@ -17,10 +17,10 @@ import httpx
 import pytest
 from browser_helpers import free_port
 from fastapi.testclient import TestClient
+from runner_helpers import training_client
 
 from app.runtime import SimulationRunner
 from app.training.store import TrainingStore
-from server.api import create_app
 
 HEADERS = {"X-Scanguide-Session": "trainer"}
 REPO = Path(__file__).resolve().parent.parent
@@ -29,16 +29,8 @@ SCANGUIDE = Path(sys.executable).parent / "scanguide"
 
 @pytest.fixture()
 def client(tmp_path: Path) -> Iterator[tuple[TestClient, SimulationRunner, TrainingStore]]:
-    runner = SimulationRunner("free")
-    runner.start()
-    store = TrainingStore(tmp_path / "records.db")
-    app = create_app(runner, store=store)
-    try:
-        with TestClient(app, base_url="http://127.0.0.1:8000", headers=HEADERS) as c:
-            yield c, runner, store
-    finally:
-        runner.stop()
-        store.close()
+    with training_client(tmp_path / "records.db", HEADERS) as parts:
+        yield parts
 
 
 def test_a_trainees_attempt_is_recorded_live_finished_and_scored(

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from runner_helpers import training_client
 
 from app.runtime import SimulationRunner
 from app.session import Session
@@ -20,7 +21,6 @@ from app.training.attempts import AttemptRecording, trainee_id_for
 from app.training.images import ImageScorer
 from app.training.scoring import IMAGE_TERMS
 from app.training.store import Attempt, TrainingStore
-from server.api import create_app
 from server.api_training import training_router
 from server.replays import ReplayPool
 from server.stations import SharedRunnerHost
@@ -30,16 +30,8 @@ HEADERS = {"X-Scanguide-Session": "trainer"}
 
 @pytest.fixture()
 def client(tmp_path: Path) -> Iterator[tuple[TestClient, SimulationRunner, TrainingStore]]:
-    runner = SimulationRunner("free")
-    runner.start()
-    store = TrainingStore(tmp_path / "records.db")
-    app = create_app(runner, store=store)
-    try:
-        with TestClient(app, base_url="http://127.0.0.1:8000", headers=HEADERS) as c:
-            yield c, runner, store
-    finally:
-        runner.stop()
-        store.close()
+    with training_client(tmp_path / "records.db", HEADERS) as parts:
+        yield parts
 
 
 def test_a_finished_stratus_attempt_is_rescored_with_its_image_off_the_simulation_thread(
