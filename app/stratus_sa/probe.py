@@ -20,6 +20,7 @@ not the element directivity, sets the lateral resolution, and the sweep widens t
 from __future__ import annotations
 
 import copy
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,6 +61,13 @@ class LinearProbe:
     def wavelength(self) -> float:
         """λ = c / fc [m]."""
         return float(self.param.c) / self.fc
+
+    @functools.cached_property
+    def pulse_duration(self) -> float:
+        """Length [s] of the two-way (pulse-echo) pulse, `pymust.getpulse(param, 2)`: the same for
+        every pose, so it is computed once."""
+        _, t = pymust.getpulse(self.param_copy(), 2)
+        return float(t[-1])
 
     @property
     def element_x(self) -> np.ndarray:

@@ -220,8 +220,7 @@ def simulate_rf(
         p_probe = np.vstack([p_probe, [p_probe[0, 0], 1e-6, p_probe[0, 2]]])
         rc = np.append(rc, 0.0)
     x, y, z = (np.ascontiguousarray(p_probe[:, i]) for i in range(3))
-    _, tp = pymust.getpulse(probe.param_copy(), 2)
-    t_first, t_last = echo_window(probe, p_probe, float(tp[-1]))
+    t_first, t_last = echo_window(probe, p_probe, probe.pulse_duration)
     return windowed_simus(probe, x, y, z, rc, t_first, t_last)
 
 
@@ -256,10 +255,9 @@ def windowed_simus(
     param = probe.param_copy()
     fc, fs, c = float(param.fc), float(param.fs), float(param.c)
     ratio = int(round(fs / fc))
-    _, tp = pymust.getpulse(probe.param_copy(), 2)
     # simus's own frequency step: a record to the farthest echo, twice over (its time aliasing).
     max_d = float(np.sqrt(np.max((x[:, None] - probe.element_x) ** 2 + z[:, None] ** 2)))
-    max_d += float(tp[-1]) * c
+    max_d += probe.pulse_duration * c
     df_full = 1 / 2 / (2 * max_d / c + float(np.max(probe.delays_tx)))
     # K periods of fc in the record: the period K / fc must cover the echo window; fs = ratio·fc
     # makes the record exactly ratio·K samples (the 1e-12 keeps simus's ceil(fc / df) at K).

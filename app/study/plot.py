@@ -159,7 +159,7 @@ def plot_results(path: Path, out_dir: Path, *, metrics: Sequence[str] | None = N
         fig.savefig(file)
         plt.close(fig)
         paths.append(file)
-    return paths + plot_corners(path, out_dir) + plot_corners(path, out_dir, "error_max")
+    return paths + plot_corners(path, out_dir)
 
 
 _BIN_LABELS = {
@@ -170,7 +170,9 @@ _BIN_LABELS = {
 }
 
 
-def plot_corners(path: Path, out_dir: Path, statistic: str = "error_mean") -> list[Path]:
+def plot_corners(
+    path: Path, out_dir: Path, statistics: Sequence[str] = ("error_mean", "error_max")
+) -> list[Path]:
     """Each tip curve's error against the local radius of curvature (the `corner.*` bins).
 
     One figure per curve fixture and statistic ("error_mean" and "error_max" of each bin): x the
@@ -187,7 +189,7 @@ def plot_corners(path: Path, out_dir: Path, statistic: str = "error_mean") -> li
     columns = sorted({k for row in ok for k in row if k.startswith("corner.")})
     fixtures = sorted({c.split(".")[1] for c in columns})
     paths: list[Path] = []
-    for fixture in fixtures:
+    for statistic, fixture in itertools.product(statistics, fixtures):
         bins = [b for b in _BIN_LABELS if f"corner.{fixture}.{b}.{statistic}" in columns]
         panel_factor, line_factors = (factors[-1], factors[:-1]) if factors else (None, [])
         panels: list[Any] = [None]

@@ -121,17 +121,22 @@ def corner_metrics(session: Any) -> dict[str, float]:
     return out
 
 
-def run_one(run: Run) -> dict[str, Any]:
-    """Run one study run headless and return its row (never raises on the run's own failure)."""
-    from app.session import Session
-
-    row: dict[str, Any] = {
+def _row_head(run: Run) -> dict[str, Any]:
+    """What every row of a run starts with: its id, exercise, seed, seconds and factors."""
+    return {
         "run_id": run.run_id,
         "exercise": run.exercise,
         "seed": run.seed,
         "seconds": run.seconds,
         **dict(run.factors),
     }
+
+
+def run_one(run: Run) -> dict[str, Any]:
+    """Run one study run headless and return its row (never raises on the run's own failure)."""
+    from app.session import Session
+
+    row = _row_head(run)
     t0 = time.perf_counter()
     try:
         session = Session.load(run.exercise, overrides=run.overrides, seed=run.seed)
@@ -186,12 +191,9 @@ def write_rows(path: Path, rows: Sequence[dict[str, Any]], factors: Sequence[str
 
 
 def _failed(run: Run, error: BaseException) -> dict[str, Any]:
+    """The row of a run whose worker died (the run itself never raised to us)."""
     return {
-        "run_id": run.run_id,
-        "exercise": run.exercise,
-        "seed": run.seed,
-        "seconds": run.seconds,
-        **dict(run.factors),
+        **_row_head(run),
         "status": "failed",
         "error": f"{type(error).__name__}: {error}",
         "run_wall_s": None,
