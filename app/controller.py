@@ -60,6 +60,7 @@ import mujoco
 import numpy as np
 from scipy.linalg import lapack
 
+from . import step_kernels
 from .errors import InvalidPoseError
 from .model import TIP_SITE, UR5_MAX_JOINT_SPEED, site_id
 from .rotations import rotate_world
@@ -72,8 +73,6 @@ SolverStatus = Literal["optimal", "relaxed", "fallback", "failed"]
 
 #: daqp constraint senses.
 _SOFT = SOFT
-#: mju_cholFactor's pivot floor: a pivot below it (≤ 0 in effect) means "not positive definite".
-_PIVOT_FLOOR = 1e-300
 #: A row short by more than this after the solve [m or rad] counts as given up (yielded); far
 #: above the soft rows' ρ·λ residual, far below any tolerance.
 _SHORT = 1e-8
@@ -233,7 +232,6 @@ class Controller:
         self._predicted_wxyz = np.array([1.0, 0.0, 0.0, 0.0])
         self._measured_outside = False
         self._singular_value = math.inf
-        self._rel = np.empty(4)
         self._jacobians: dict[str, np.ndarray] = {}
         self._jacobian_buffers: dict[str, np.ndarray] = {}
         self._site_ids: dict[str, int] = {}
@@ -242,14 +240,10 @@ class Controller:
         # once: making a view costs as much as a small product.
         self._dx = np.zeros(6)
         self._dp, self._rotvec = self._dx[:3], self._dx[3:]
-        self._neg_dx = np.zeros(6)
-        self._residual = np.zeros(6)
-        self._head: np.ndarray | None = None  # the stack's head rows, and their blocks' view
-        self._head_blocks = np.zeros((2, 3, 3))
         self._H = np.zeros((nv, nv))
         self._f = np.zeros(nv)
         self._JtJ = np.zeros((nv, nv))
-        # The tip's Jacobian buffer, with its halves and blocks as views.
+        # The tip's Jacobian buffer, with its halves as views.
         self._J = np.zeros((6, nv))
         self._J_halves = (self._J[:3], self._J[3:])
         self._jacobian_buffers[frame] = self._J
@@ -270,23 +264,18 @@ class Controller:
         self._measured_views = self._frame_views.setdefault(id(self.configuration), {})
         self._predicted_views = self._frame_views.setdefault(id(self._predicted), {})
         self._lin_views = self._measured_views
-        self._shifted = np.zeros((nv, nv))
         self._weights: tuple[float, ...] = ()
-        self._w = np.ones((2, 3, 1))
-        self._damping = math.nan
-        self._damping_eye = np.zeros((nv, nv))
-        self._threshold = math.nan
-        self._threshold_eye = np.zeros((nv, nv))
-        # The joint box: [q_U; q_L], and its clip [[0, step]; [−step, 0]] (see `_joint_box`).
-        self._limits = np.stack((model.jnt_range[:, 1], model.jnt_range[:, 0]))
-        self._box_high = np.zeros((2, nv))
-        self._box_low = np.zeros((2, nv))
-        self._box_step = math.nan  # the step the two clips above hold
-        self._change = np.zeros((2, 1))
-        self._window = np.zeros((2, nv))
+        self._w = np.ones(6)
+        # The joint box's limits, [q_U; q_L] (see `_joint_box`), and a stand-in previous
+        # command for a step without one.
+        self._limits = np.ascontiguousarray(
+            np.stack((model.jnt_range[:, 1], model.jnt_range[:, 0]))
+        )
+        self._no_previous = np.zeros(nv)
         self._stack = RowStack(nv, frame, head=6)
         for fixture in self.fixtures:
             self._site_ids[fixture.frame] = site_id(model, fixture.frame)
+        step_kernels.warm_up()  # compiled (or loaded) now, not in the first control cycle
 
     def add_fixture(self, fixture: Fixture) -> None:
         """Add a fixture; its frame must be a site of the model."""
@@ -360,22 +349,18 @@ class Controller:
         """
         prm = self.params
         p, _, R_flat = self._lin_tip
-        k = min(prm.gain * prm.dt, 1.0)
-        dp, rotvec = self._dp, self._rotvec
-        np.subtract(target_position, p, out=dp)
-        dp *= k
-        tip_wxyz, rel = self._lin_wxyz, self._rel
-        mujoco.mju_mat2Quat(tip_wxyz, R_flat)
-        mujoco.mju_negQuat(rel, tip_wxyz)
-        mujoco.mju_mulQuat(rel, target_wxyz, rel)
-        if rel[0] < 0.0:  # the short way round
-            rel *= -1.0
-        mujoco.mju_quat2Vel(rotvec, rel, 1.0 / k)  # rotation vector times k
-        for vector, limit in ((dp, prm.max_linear_speed), (rotvec, prm.max_angular_speed)):
-            x, y, z = vector.tolist()
-            norm = math.sqrt(x * x + y * y + z * z)
-            if norm > limit * prm.dt:
-                vector *= limit * prm.dt / norm
+        step_kernels.spring_step(
+            p,
+            R_flat,
+            target_position,
+            target_wxyz,
+            min(prm.gain * prm.dt, 1.0),
+            prm.max_linear_speed * prm.dt,
+            prm.max_angular_speed * prm.dt,
+            self._dx,
+            self._lin_wxyz,
+        )
+        dp, rotvec, tip_wxyz = self._dp, self._rotvec, self._lin_wxyz
         return dp, rotvec, tip_wxyz
 
     @property
@@ -407,15 +392,9 @@ class Controller:
         into the stack's head rows: `RowStack.fill` then gives MJ with the fixtures' rows."""
         prm = self.params
         if prm.weights != self._weights:
-            self._w = np.asarray(prm.weights, dtype=float).reshape(2, 3, 1)
+            self._w = np.asarray(prm.weights, dtype=float).reshape(6)
             self._weights = prm.weights
-        if head is not self._head:  # a new stack: its two diagonal 3×3 blocks as one view
-            rows, cols = head.strides
-            self._head = head
-            self._head_blocks = np.lib.stride_tricks.as_strided(
-                head, shape=(2, 3, 3), strides=(3 * rows + 3 * cols, rows, cols)
-            )
-        np.multiply(self._lin_tip[1].T, self._w, out=self._head_blocks)
+        step_kernels.weighted_rotation(self._lin_tip[2], self._w, head)
 
     def _objective(self) -> tuple[np.ndarray, np.ndarray]:
         """(H, f) of ½ΔqᵀHΔq + fᵀΔq for ‖W (J Δq − Δx_d)‖² + λ‖Δq‖² (after `RowStack.fill`).
@@ -427,36 +406,21 @@ class Controller:
         """
         prm = self.params
         stack = self._stack
-        Y = stack.head_product
-        J = self._J
         nv = self.model.nv
-        H, f = self._H, self._f
-        np.negative(self._dx, out=self._neg_dx)
-        np.matmul(stack.head, self._neg_dx, out=self._residual)  # −M Δx_d
-        mujoco.mju_mulMatTVec(f, Y, self._residual)
-        mujoco.mju_mulMatTMat(H, Y, Y)
-        if prm.damping != self._damping:
-            self._damping_eye = prm.damping * np.eye(nv)
-            self._damping = prm.damping
-        H += self._damping_eye
+        J = self._J
+        H, f, JtJ = self._H, self._f, self._JtJ
+        # Far from a singularity JᵀJ − σ₀²I is positive definite, which proves σ_min(J) > σ₀
+        # at a third of an eigenvalue solve's cost (σ_min(J)² is the smallest eigenvalue of
+        # JᵀJ: J, not W·J, as a zero weight, an axis left to the fixtures, is not a singularity
+        # of the arm); only near one is σ_min computed.
+        threshold = prm.singularity_threshold if prm.singularity_damping > 0.0 else 0.0
+        far = step_kernels.objective(
+            stack.head, stack.head_product, self._dx, J, prm.damping, threshold, H, f, JtJ
+        )
         self._singular_value = math.inf
-        if prm.singularity_damping > 0.0:
-            # σ_min(J)² is the smallest eigenvalue of JᵀJ (J, not W·J: a zero weight, an axis
-            # left to the fixtures, is not a singularity of the arm). Far from a singularity a
-            # Cholesky factorisation of JᵀJ − σ₀²I succeeds, which proves σ_min > σ₀ at a
-            # third of an eigenvalue solve's cost; only near one is σ_min computed. MuJoCo's
-            # mju_cholFactor counts the pivots below its floor: full rank = every pivot > 0.
-            JtJ = self._JtJ
-            mujoco.mju_mulMatTMat(JtJ, J, J)
-            threshold = prm.singularity_threshold
-            if threshold != self._threshold:
-                self._threshold_eye = (threshold * threshold) * np.eye(nv)
-                self._threshold = threshold
-            shifted = self._shifted
-            np.subtract(JtJ, self._threshold_eye, out=shifted)
-            if mujoco.mju_cholFactor(shifted, _PIVOT_FLOOR) == nv:
-                sigma = math.inf
-            else:
+        if threshold > 0.0:
+            sigma = math.inf
+            if not far:
                 smallest = lapack.dsyevr(JtJ, compute_v=0, range="I", il=1, iu=1)[0][0]
                 sigma = math.sqrt(max(float(smallest), 0.0))
             self._singular_value = sigma
@@ -470,31 +434,19 @@ class Controller:
         position limits (as mink's), speed limits and, given the previous command, the
         acceleration limit |Δq − Δq_prev| ≤ q̈_max·Δt²."""
         prm = self.params
-        step = prm.joint_speed_limit * prm.dt
-        # Both sides at once: [q_U − q; q_L − q]·gain, clipped to [0, step] and [−step, 0]. The
-        # clip at 0 keeps Δq = 0 feasible even outside a limit (never expected).
-        stack = self._stack
-        box = stack.box
-        np.subtract(self._limits, q, out=box)
-        box *= prm.position_limit_gain
-        if step != self._box_step:
-            self._box_high[0] = step
-            self._box_low[1] = -step
-            self._box_step = step
-        np.minimum(box, self._box_high, out=box)  # ufuncs: far cheaper than np.clip's wrapper
-        np.maximum(box, self._box_low, out=box)
-        if dq_previous is None or not math.isfinite(prm.joint_acceleration_limit):
-            return
-        # The acceleration window [Δq_prev + change; Δq_prev − change], clipped into the
-        # position/speed box: where the two do not overlap (a joint that must brake harder
-        # near its limit) the position limit wins. As lower ≤ 0 ≤ upper, clipping the window's
-        # two sides at once is the same as clipping each.
+        # Without a previous command (or an acceleration limit) the kernel skips the window.
         change = prm.joint_acceleration_limit * prm.dt * prm.dt
-        self._change[0, 0], self._change[1, 0] = change, -change
-        window = self._window
-        np.add(dq_previous, self._change, out=window)
-        np.minimum(window, stack.box_upper, out=window)
-        np.maximum(window, stack.box_lower, out=box)
+        if dq_previous is None or not math.isfinite(change):
+            dq_previous, change = self._no_previous, math.inf
+        step_kernels.joint_box(
+            self._limits,
+            q,
+            prm.position_limit_gain,
+            prm.joint_speed_limit * prm.dt,
+            dq_previous,
+            change,
+            self._stack.box,
+        )
 
     def _fixture_errors(self) -> tuple[dict[str, float], dict[str, float]]:
         """Every enabled fixture's error and violation on the measured configuration."""

@@ -1,0 +1,250 @@
+"""The control step's arithmetic as a few compiled kernels (numba), one call each per cycle.
+
+A control step's arithmetic is tiny (6 joints, a 6-D tip), so as numpy and MuJoCo calls it costs
+about a microsecond of call overhead per call, not per flop: the spring step, the objective and
+the joint box were some thirty calls. Each kernel here fuses one of those pieces into a single
+call of plain loops. They are compiled by numba on first use and cached beside this file
+(`cache=True`); no compiler is needed, and `warm_up` compiles them before a control loop starts,
+so a 500 Hz loop never waits for a compilation. No fastmath: every result is the IEEE
+arithmetic of the numpy and MuJoCo calls they replace (tests/test_step_kernels.py checks each
+against those calls).
+
+Conventions: rotation matrices are row-major 3×3 (`R_world_tip`), quaternions wxyz, positions
+[m], angles [rad], joint increments [rad] per control period.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+#: MuJoCo's mjMINVAL: below it a norm counts as zero (mju_normalize3/4).
+_MINVAL = 1e-15
+
+
+@njit(cache=True)
+def _mat2quat(R: np.ndarray, quat: np.ndarray) -> None:  # pragma: no cover - compiled
+    """mju_mat2Quat: the unit wxyz quaternion of a row-major rotation matrix (9,)."""
+    if R[0] + R[4] + R[8] > 0.0:
+        quat[0] = 0.5 * math.sqrt(1.0 + R[0] + R[4] + R[8])
+        quat[1] = 0.25 * (R[7] - R[5]) / quat[0]
+        quat[2] = 0.25 * (R[2] - R[6]) / quat[0]
+        quat[3] = 0.25 * (R[3] - R[1]) / quat[0]
+    elif R[0] > R[4] and R[0] > R[8]:
+        quat[1] = 0.5 * math.sqrt(1.0 + R[0] - R[4] - R[8])
+        quat[0] = 0.25 * (R[7] - R[5]) / quat[1]
+        quat[2] = 0.25 * (R[1] + R[3]) / quat[1]
+        quat[3] = 0.25 * (R[2] + R[6]) / quat[1]
+    elif R[4] > R[8]:
+        quat[2] = 0.5 * math.sqrt(1.0 - R[0] + R[4] - R[8])
+        quat[0] = 0.25 * (R[2] - R[6]) / quat[2]
+        quat[1] = 0.25 * (R[1] + R[3]) / quat[2]
+        quat[3] = 0.25 * (R[5] + R[7]) / quat[2]
+    else:
+        quat[3] = 0.5 * math.sqrt(1.0 - R[0] - R[4] + R[8])
+        quat[0] = 0.25 * (R[3] - R[1]) / quat[3]
+        quat[1] = 0.25 * (R[2] + R[6]) / quat[3]
+        quat[2] = 0.25 * (R[5] + R[7]) / quat[3]
+    norm = math.sqrt(quat[0] ** 2 + quat[1] ** 2 + quat[2] ** 2 + quat[3] ** 2)
+    if norm < _MINVAL:
+        quat[0], quat[1], quat[2], quat[3] = 1.0, 0.0, 0.0, 0.0
+    elif abs(norm - 1.0) > _MINVAL:
+        for i in range(4):
+            quat[i] /= norm
+
+
+@njit(cache=True)
+def _clip_norm(vector: np.ndarray, start: int, limit: float) -> None:  # pragma: no cover
+    """Scale vector[start:start+3] down to norm `limit` when it is longer."""
+    x, y, z = vector[start], vector[start + 1], vector[start + 2]
+    norm = math.sqrt(x * x + y * y + z * z)
+    if norm > limit:
+        scale = limit / norm
+        for i in range(start, start + 3):
+            vector[i] *= scale
+
+
+@njit(cache=True)
+def spring_step(
+    p_world_tip: np.ndarray,
+    R_world_tip: np.ndarray,
+    p_world_target: np.ndarray,
+    wxyz_world_target: np.ndarray,
+    k: float,
+    linear_step: float,
+    angular_step: float,
+    dx: np.ndarray,
+    wxyz_world_tip: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """This cycle's desired tip motion Δx_d = (Δp [m], r [rad]), world frame, and the tip's wxyz.
+
+    Δp = k·(p_target − p) and r = k·log(q_target ⊗ q_tip⁻¹) (the short way round), each
+    clipped to its step (speed limit × Δt). Written into dx (6,) and wxyz_world_tip (4,);
+    R_world_tip is the site's row-major (9,) matrix.
+    """
+    for i in range(3):
+        dx[i] = (p_world_target[i] - p_world_tip[i]) * k
+    _mat2quat(R_world_tip, wxyz_world_tip)
+    # rel = q_target ⊗ conj(q_tip) (mju_negQuat then mju_mulQuat).
+    a0, a1, a2, a3 = (
+        wxyz_world_target[0],
+        wxyz_world_target[1],
+        wxyz_world_target[2],
+        (wxyz_world_target[3]),
+    )
+    b0, b1, b2, b3 = wxyz_world_tip[0], -wxyz_world_tip[1], -wxyz_world_tip[2], (-wxyz_world_tip[3])
+    r0 = a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3
+    r1 = a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2
+    r2 = a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1
+    r3 = a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0
+    if r0 < 0.0:  # the short way round
+        r0, r1, r2, r3 = -r0, -r1, -r2, -r3
+    # mju_quat2Vel(r, rel, 1/k): the rotation vector of rel, times k.
+    sin_half = math.sqrt(r1 * r1 + r2 * r2 + r3 * r3)
+    if sin_half < _MINVAL:
+        axis0, axis1, axis2 = 1.0, 0.0, 0.0
+    else:
+        axis0, axis1, axis2 = r1 / sin_half, r2 / sin_half, r3 / sin_half
+    angle = 2.0 * math.atan2(sin_half, r0)
+    if angle > math.pi:
+        angle -= 2.0 * math.pi
+    angle /= 1.0 / k
+    dx[3], dx[4], dx[5] = axis0 * angle, axis1 * angle, axis2 * angle
+    _clip_norm(dx, 0, linear_step)
+    _clip_norm(dx, 3, angular_step)
+
+
+@njit(cache=True)
+def weighted_rotation(
+    R_world_tip: np.ndarray, weights: np.ndarray, head: np.ndarray
+) -> None:  # pragma: no cover - compiled
+    """M = W·blockdiag(Rᵀ, Rᵀ) into head (6, 6): world-frame motion → weighted tip-frame residual.
+
+    weights (6,) is W's diagonal (3 position weights [1/m], 3 orientation weights [1/rad]).
+    """
+    for block in range(2):
+        offset = 3 * block
+        for i in range(3):
+            w = weights[offset + i]
+            for j in range(6):
+                head[offset + i, j] = 0.0
+            for j in range(3):
+                head[offset + i, offset + j] = R_world_tip[3 * j + i] * w
+
+
+@njit(cache=True)
+def objective(
+    M: np.ndarray,
+    Y: np.ndarray,
+    dx: np.ndarray,
+    J: np.ndarray,
+    damping: float,
+    threshold: float,
+    H: np.ndarray,
+    f: np.ndarray,
+    JtJ: np.ndarray,
+) -> bool:  # pragma: no cover - compiled
+    """H = YᵀY + λI and f = −Yᵀ M Δx_d, for ‖W (J Δq − Δx_d)‖² + λ‖Δq‖² with Y = MJ.
+
+    Also JᵀJ into JtJ, and whether JᵀJ − σ₀²I (σ₀ = threshold) is positive definite, which
+    proves the tip Jacobian's smallest singular value is above σ₀ (a Cholesky factorisation,
+    cheaper than an eigenvalue solve). threshold ≤ 0 skips the test (returns True).
+    """
+    rows, nv = Y.shape
+    residual = np.empty(rows)
+    for i in range(rows):  # −M Δx_d
+        total = 0.0
+        for j in range(M.shape[1]):
+            total += M[i, j] * dx[j]
+        residual[i] = -total
+    for a in range(nv):
+        total = 0.0
+        for i in range(rows):
+            total += Y[i, a] * residual[i]
+        f[a] = total
+        for b in range(a, nv):
+            total = 0.0
+            for i in range(rows):
+                total += Y[i, a] * Y[i, b]
+            H[a, b] = total
+            H[b, a] = total
+        H[a, a] += damping
+    if threshold <= 0.0:
+        return True
+    for a in range(nv):
+        for b in range(a, nv):
+            total = 0.0
+            for i in range(J.shape[0]):
+                total += J[i, a] * J[i, b]
+            JtJ[a, b] = total
+            JtJ[b, a] = total
+    return _positive_definite(JtJ, threshold * threshold)
+
+
+@njit(cache=True)
+def _positive_definite(A: np.ndarray, shift: float) -> bool:  # pragma: no cover - compiled
+    """Whether A − shift·I is positive definite (Cholesky; every pivot > 0)."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        pivot = A[j, j] - shift
+        for k in range(j):
+            pivot -= L[j, k] * L[j, k]
+        if not pivot > 0.0:  # also catches NaN
+            return False
+        L[j, j] = math.sqrt(pivot)
+        for i in range(j + 1, n):
+            total = A[i, j]
+            for k in range(j):
+                total -= L[i, k] * L[j, k]
+            L[i, j] = total / L[j, j]
+    return True
+
+
+@njit(cache=True)
+def joint_box(
+    limits: np.ndarray,
+    q: np.ndarray,
+    gain: float,
+    step: float,
+    dq_previous: np.ndarray,
+    change: float,
+    box: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """Simple bounds on Δq [rad] into box (2, nv): row 0 upper, row 1 lower.
+
+    Position limits as mink's (gain·(q_U − q), gain·(q_L − q)) clipped to the speed step,
+    [0, step] and [−step, 0], so Δq = 0 stays feasible; limits is (2, nv): [q_U; q_L]. Then,
+    when change is finite, the acceleration window [Δq_prev − change, Δq_prev + change] clipped
+    into that box (where the two do not overlap, the position limit wins).
+    """
+    nv = q.shape[0]
+    for i in range(nv):
+        upper = (limits[0, i] - q[i]) * gain
+        lower = (limits[1, i] - q[i]) * gain
+        upper = max(min(upper, step), 0.0)
+        lower = max(min(lower, 0.0), -step)
+        if math.isfinite(change):
+            upper, lower = (
+                max(min(dq_previous[i] + change, upper), lower),
+                max(min(dq_previous[i] - change, upper), lower),
+            )
+        box[0, i] = upper
+        box[1, i] = lower
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel, so a control loop never waits for one."""
+    R = np.eye(3).reshape(9)
+    dx, wxyz = np.zeros(6), np.zeros(4)
+    spring_step(np.zeros(3), R, np.zeros(3), np.array([1.0, 0, 0, 0]), 0.04, 2e-4, 2e-3, dx, wxyz)
+    head = np.zeros((6, 6))
+    weighted_rotation(R, np.ones(6), head)
+    J = np.eye(6)
+    objective(head, J, dx, J, 1e-8, 0.04, np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6)))
+    limits = np.stack((np.ones(6), -np.ones(6)))
+    # The box is the first columns of the row stack's bounds: a strided view, as here.
+    box = np.zeros((2, 24))[:, :6]
+    joint_box(limits, np.zeros(6), 0.95, 0.006, np.zeros(6), math.inf, box)

@@ -1,0 +1,229 @@
+"""The control step's compiled kernels (app.step_kernels) give the numpy and MuJoCo numbers.
+
+Each kernel replaced a chain of numpy/MuJoCo calls; each test rebuilds that chain and compares,
+over random inputs (hypothesis, derandomised: the same examples every run).
+"""
+
+import math
+
+import mujoco
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from app import step_kernels
+
+KERNELS = settings(max_examples=200, derandomize=True, deadline=None)
+
+unit = st.floats(-1.0, 1.0, allow_nan=False)
+quaternions = st.tuples(unit, unit, unit, unit).filter(lambda q: sum(x * x for x in q) > 1e-3)
+
+
+def _wxyz(q: tuple[float, float, float, float]) -> np.ndarray:
+    quat = np.asarray(q, dtype=float)
+    return quat / np.linalg.norm(quat)
+
+
+def _matrix(q: tuple[float, float, float, float]) -> np.ndarray:
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, _wxyz(q))
+    return R
+
+
+def _spring_reference(
+    p: np.ndarray,
+    R: np.ndarray,
+    target: np.ndarray,
+    wxyz: np.ndarray,
+    k: float,
+    lin: float,
+    ang: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The spring step as the controller computed it with MuJoCo's calls before the kernel."""
+    dp = (target - p) * k
+    tip, rel, rotvec = np.zeros(4), np.zeros(4), np.zeros(3)
+    mujoco.mju_mat2Quat(tip, R)
+    mujoco.mju_negQuat(rel, tip)
+    mujoco.mju_mulQuat(rel, wxyz, rel)
+    if rel[0] < 0.0:
+        rel *= -1.0
+    mujoco.mju_quat2Vel(rotvec, rel, 1.0 / k)
+    for vector, limit in ((dp, lin), (rotvec, ang)):
+        norm = float(np.linalg.norm(vector))
+        if norm > limit:
+            vector *= limit / norm
+    return np.concatenate((dp, rotvec)), tip
+
+
+@KERNELS
+@given(quaternions)
+def test_mat2quat_is_mujocos(q: tuple[float, float, float, float]) -> None:
+    R = _matrix(q)
+    expected, got = np.zeros(4), np.zeros(4)
+    mujoco.mju_mat2Quat(expected, R)
+    step_kernels.spring_step(
+        np.zeros(3), R, np.zeros(3), _wxyz(q), 0.04, 1.0, 1.0, np.zeros(6), got
+    )
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)
+
+
+def test_mat2quat_every_branch() -> None:
+    """Half-turns about x, y and z take the three branches a random rotation rarely meets."""
+    for rotvec in ([0.0, 0.0, 0.3], [math.pi, 0, 0], [0, math.pi, 0], [0, 0, math.pi]):
+        R = Rotation.from_rotvec(rotvec).as_matrix().reshape(9)
+        expected, got = np.zeros(4), np.zeros(4)
+        mujoco.mju_mat2Quat(expected, R)
+        step_kernels.spring_step(
+            np.zeros(3), R, np.zeros(3), expected.copy(), 0.04, 1.0, 1.0, np.zeros(6), got
+        )
+        np.testing.assert_allclose(got, expected, rtol=0, atol=1e-15)
+
+
+@KERNELS
+@given(
+    quaternions,
+    quaternions,
+    st.tuples(unit, unit, unit),
+    st.floats(1e-3, 1.0),
+    st.floats(1e-5, 1e-2),
+    st.floats(1e-4, 0.1),
+)
+def test_spring_step_is_the_mujoco_chain(
+    tip: tuple[float, float, float, float],
+    target: tuple[float, float, float, float],
+    offset: tuple[float, float, float],
+    k: float,
+    linear_step: float,
+    angular_step: float,
+) -> None:
+    p = np.array([0.4, -0.1, 0.2])
+    target_p = p + 0.01 * np.asarray(offset)
+    R, wxyz = _matrix(tip), _wxyz(target)
+    dx, tip_wxyz = np.zeros(6), np.zeros(4)
+    step_kernels.spring_step(p, R, target_p, wxyz, k, linear_step, angular_step, dx, tip_wxyz)
+    expected_dx, expected_tip = _spring_reference(
+        p, R, target_p, wxyz, k, linear_step, angular_step
+    )
+    np.testing.assert_allclose(dx, expected_dx, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(tip_wxyz, expected_tip, rtol=0, atol=1e-15)
+    # The clip holds: neither half is longer than its step.
+    assert np.linalg.norm(dx[:3]) <= linear_step * (1 + 1e-12)
+    assert np.linalg.norm(dx[3:]) <= angular_step * (1 + 1e-12)
+
+
+def test_spring_step_at_the_target_is_zero() -> None:
+    R = _matrix((0.9, 0.1, -0.2, 0.3))
+    wxyz, dx, tip = np.zeros(4), np.ones(6), np.zeros(4)
+    mujoco.mju_mat2Quat(wxyz, R)
+    p = np.array([0.1, 0.2, 0.3])
+    step_kernels.spring_step(p, R, p.copy(), wxyz, 0.04, 1e-3, 1e-2, dx, tip)
+    # The quaternion's round trip through the matrix leaves ~1e-18 rad, as MuJoCo's calls do.
+    np.testing.assert_allclose(dx, np.zeros(6), rtol=0, atol=1e-16)
+
+
+@KERNELS
+@given(quaternions, st.lists(st.floats(0.0, 10.0), min_size=6, max_size=6))
+def test_weighted_rotation_is_w_blockdiag_rt(
+    q: tuple[float, float, float, float], weights: list[float]
+) -> None:
+    R = _matrix(q)
+    head = np.full((6, 6), np.nan)  # every element must be written
+    step_kernels.weighted_rotation(R, np.asarray(weights), head)
+    Rt = R.reshape(3, 3).T
+    expected = np.diag(weights) @ np.block([[Rt, np.zeros((3, 3))], [np.zeros((3, 3)), Rt]])
+    np.testing.assert_allclose(head, expected, rtol=0, atol=1e-15)
+
+
+@KERNELS
+@given(st.integers(0, 2**32 - 1), st.floats(0.0, 1e-2), st.floats(0.0, 0.2))
+def test_objective_is_the_normal_equations(seed: int, damping: float, threshold: float) -> None:
+    rng = np.random.default_rng(seed)
+    M = rng.normal(size=(6, 6))
+    J = rng.normal(size=(6, 6)) * rng.uniform(0.01, 1.0, size=6)  # some near-singular columns
+    Y = M @ J
+    dx = rng.normal(size=6) * 1e-3
+    H, f, JtJ = np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6))
+    far = step_kernels.objective(M, Y, dx, J, damping, threshold, H, f, JtJ)
+    np.testing.assert_allclose(H, Y.T @ Y + damping * np.eye(6), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(f, -Y.T @ (M @ dx), rtol=1e-12, atol=1e-17)
+    if threshold <= 0.0:
+        assert far
+        return
+    np.testing.assert_allclose(JtJ, J.T @ J, rtol=1e-13, atol=1e-15)
+    sigma_min = np.linalg.svd(J, compute_uv=False)[-1]
+    if abs(sigma_min - threshold) > 1e-9:  # off the boundary the answer is exact
+        assert far == (sigma_min > threshold)
+
+
+def test_objective_of_a_singular_jacobian_is_not_far() -> None:
+    J = np.eye(6)
+    J[:, 4] = 0.0  # a lost axis: σ_min = 0
+    out = np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6))
+    assert not step_kernels.objective(np.eye(6), J, np.zeros(6), J, 0.0, 0.04, *out)
+    J[:, 4] = [0, 0, 0, 0, 0.05, 0]  # σ_min = 0.05 > 0.04
+    assert step_kernels.objective(np.eye(6), J, np.zeros(6), J, 0.0, 0.04, *out)
+    J[:, 4] = np.nan  # a NaN never passes for positive definite
+    assert not step_kernels.objective(np.eye(6), J, np.zeros(6), J, 0.0, 0.04, *out)
+
+
+def _box_reference(
+    limits: np.ndarray,
+    q: np.ndarray,
+    gain: float,
+    step: float,
+    previous: np.ndarray | None,
+    change: float,
+) -> np.ndarray:
+    """The joint box as the controller computed it with numpy before the kernel."""
+    box = (limits - q) * gain
+    box[0] = np.clip(box[0], 0.0, step)
+    box[1] = np.clip(box[1], -step, 0.0)
+    if previous is not None:
+        upper, lower = box[0].copy(), box[1].copy()
+        box[0] = np.maximum(np.minimum(previous + change, upper), lower)
+        box[1] = np.maximum(np.minimum(previous - change, upper), lower)
+    return box
+
+
+@KERNELS
+@given(
+    st.lists(st.floats(-7.0, 7.0), min_size=6, max_size=6),
+    st.lists(st.floats(-0.01, 0.01), min_size=6, max_size=6),
+    st.floats(0.1, 1.0),
+    st.floats(1e-4, 1e-2),
+    st.one_of(st.none(), st.floats(0.0, 1e-3)),
+)
+def test_joint_box_is_the_clipped_limits(
+    q: list[float], previous: list[float], gain: float, step: float, change: float | None
+) -> None:
+    limits = np.stack((np.full(6, 2 * math.pi), np.full(6, -2 * math.pi)))
+    limits[:, 2] = (math.pi, -math.pi)  # the elbow's tighter range: q may be outside it
+    q_array, previous_array = np.asarray(q), np.asarray(previous)
+    box = np.zeros((2, 30))[:, :6]  # a strided view, as the row stack's box is
+    step_kernels.joint_box(
+        limits,
+        q_array,
+        gain,
+        step,
+        previous_array,
+        math.inf if change is None else change,
+        box,
+    )
+    expected = _box_reference(
+        limits, q_array, gain, step, None if change is None else previous_array, change or 0.0
+    )
+    np.testing.assert_array_equal(box, expected)
+    assert np.all(box[1] <= box[0])  # never an empty box
+    assert np.all(box[1] <= 0.0) or change is not None  # Δq = 0 feasible without the window
+
+
+def test_warm_up_compiles_every_kernel() -> None:
+    step_kernels.warm_up()
+    for kernel in (
+        step_kernels.spring_step,
+        step_kernels.weighted_rotation,
+        step_kernels.objective,
+        step_kernels.joint_box,
+    ):
+        assert kernel.signatures, kernel
