@@ -19,13 +19,14 @@ The numbers are those of `Fixture.rows` (tests/test_speed_rows.py).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .alarms import alarm_threshold
+from .row_kernels import affine_h, fill_stack, product_rows
 
 if TYPE_CHECKING:
     from .fixtures import Fixture
@@ -131,12 +132,22 @@ class RowStack:
                 self.H[rows], self.c[rows] = constant
         self.sense[nv:] = np.where(self.safety, HARD, SOFT)
         self.any_safety = bool(self.safety.any())
-        # One product gives h for every affine row on the controller's frame; other rows'
-        # values are overwritten right after it.
+        # The index arrays of the compiled fill (`row_kernels.fill_stack`): the affine rows on
+        # the controller's frame (h from c), the rows of _L multiplied with its Jacobian (the
+        # head's and its fixtures'), each other frame's rows, and the slots' boundaries.
         self.affine_on_frame = any(slot.affine_main for slot in slots)
-        self._H3 = self.H[:, :3]
+        self._affine_main = _indices(s for s in slots if s.affine_main)
+        head = self.head_rows
+        self._main_rows = np.concatenate(
+            (np.arange(head), head + _indices(s for s in slots if s.fixture.frame == self.frame))
+        ).astype(np.int64)
         self.frames = sorted({slot.fixture.frame for slot in slots} - {self.frame})
-        self._work = np.empty(m)
+        self._frame_rows = [
+            (other, head + _indices(s for s in slots if s.fixture.frame == other))
+            for other in self.frames
+        ]
+        self._bounds = np.array([0] + [s.stop for s in slots], dtype=np.int64)
+        self._no_point = np.zeros(3)
         self.short = np.empty(m)  # the caller's workspace for h − A Δq
         # Every cycle's work per slot, bound once to its rows (views made here, not per cycle).
         self._kernels: list[tuple[str, RowKernel]] = []
@@ -150,10 +161,6 @@ class RowStack:
             else:
                 continue
             self._kernels.append((slot.fixture.frame, kernel))
-        self._runs = [
-            (frame, [slice(s.start, s.stop) for s in slots if s.fixture.frame == frame])
-            for frame in self.frames
-        ]
 
     def sync(self, fixtures: Sequence[Fixture], pose: PoseOf) -> None:
         """Recompute the layout if a fixture was added, removed, toggled or re-parameterised.
@@ -222,9 +229,6 @@ class RowStack:
             recovery: The largest closing per cycle of a violated fixture [m or rad].
         """
         H, h = self.H, self.h
-        if self.affine_on_frame:
-            np.matmul(self._H3, pose(self.frame)[0], out=h)
-            np.subtract(self.c, h, out=h)
         if self._fresh:  # the rows the rebuild computed this cycle: not computed again
             for index, (H_rows, h_rows) in self._fresh.items():
                 slot = self.slots[index]
@@ -236,32 +240,40 @@ class RowStack:
         else:
             for frame, kernel in self._kernels:
                 kernel(*pose(frame))
-        np.matmul(self._L, jacobian(self.frame), out=self._products)  # head and rows at once
-        for frame, runs in self._runs:  # rows on other frames: their own Jacobian
-            J = jacobian(frame)
-            for rows in runs:
-                np.matmul(H[rows], J, out=self.A[rows])
+        # In one compiled call: the affine rows' h = c − H[:, :3] p, the head and the rows on
+        # the controller's frame times its Jacobian, the velocity damper and the bounded return.
         # Velocity damper: a row with room to spare (h < 0) may use only the fraction
         # `approach` of it per cycle: the command nears a wall geometrically, and the servo,
         # which cannot stop dead within a cycle, does not carry the arm past it.
-        if approach != 1.0:  # approach·h where h < 0, h where h ≥ 0 (0 < approach ≤ 1)
-            np.multiply(h, approach, out=self._work)
-            np.maximum(h, self._work, out=h)
         # Bounded return: when violated by more than one recovery step, relax the whole fixture
         # uniformly (a larger ε) so that its worst row asks for exactly one step.
-        values = h.tolist()  # Python floats: cheaper than a reduction per fixture
-        for slot in self.slots:
-            worst = max(values[slot.start : slot.stop], default=0.0)
-            if worst > recovery:
-                h[slot.start : slot.stop] -= worst - recovery
+        fill_stack(
+            self._L,
+            jacobian(self.frame),
+            self._products,
+            self._main_rows,
+            pose(self.frame)[0] if self.affine_on_frame else self._no_point,
+            self.c,
+            self._affine_main,
+            h,
+            self._bounds,
+            approach,
+            recovery,
+        )
+        for frame, rows in self._frame_rows:  # rows on other frames: their own Jacobian
+            product_rows(self._L, jacobian(frame), self._products, rows)
+
+
+def _indices(slots: Iterable[Slot]) -> np.ndarray:
+    """The rows of these slots, as int64 indices into ``h``."""
+    return np.array([i for s in slots for i in range(s.start, s.stop)], dtype=np.int64)
 
 
 class _AffineKernel:
     """``h = c − H[:, :3] p`` of one affine fixture into its rows (on a frame of its own)."""
 
     def __init__(self, H3: np.ndarray, c: np.ndarray, h_out: np.ndarray) -> None:
-        self._H3, self._c, self._h = H3, c, h_out
+        self._H3, self._c, self._h = np.ascontiguousarray(H3), np.ascontiguousarray(c), h_out
 
     def __call__(self, p_world_frame: np.ndarray, R_world_frame: np.ndarray) -> None:
-        np.matmul(self._H3, p_world_frame, out=self._h)
-        np.subtract(self._c, self._h, out=self._h)
+        affine_h(self._H3, self._c, p_world_frame, self._h)
