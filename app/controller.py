@@ -272,6 +272,11 @@ class Controller:
             np.stack((model.jnt_range[:, 1], model.jnt_range[:, 0]))
         )
         self._no_previous = np.zeros(nv)
+        # The row stack's slots as arrays, for the step's report (see `_solve`).
+        self._owners: list[tuple[str, int, int, bool]] | None = None
+        self._starts = self._stops = np.zeros(0, dtype=np.int64)
+        self._worst = np.zeros(0)
+        self._at_bound = np.zeros(0, dtype=np.bool_)
         self._stack = RowStack(nv, frame, head=6)
         for fixture in self.fixtures:
             self._site_ids[fixture.frame] = site_id(model, fixture.frame)
@@ -595,20 +600,34 @@ class Controller:
         shortfalls: dict[str, float] = {}
         yielded: tuple[tuple[str, str], ...] = ()
         if stack.slots:
-            product = stack.short
-            mujoco.mju_mulMatVec(product, A, dq)  # A Δq; MuJoCo's call is the cheapest here
-            np.subtract(h_rows, product, out=product)
-            short = product.tolist()
-            # daqp's working set: rows with a non-zero multiplier are at their bound.
+            if stack.owners is not self._owners:  # a new layout: its slots as arrays
+                self._owners = stack.owners
+                self._starts = np.array([start for _, start, _, _ in stack.owners])
+                self._stops = np.array([stop for _, _, stop, _ in stack.owners])
+                self._worst = np.zeros(len(stack.owners))
+                self._at_bound = np.zeros(len(stack.owners), dtype=np.bool_)
             lam = info["lam"]
-            # (None of these rows' multipliers after a fallback, or when stage 1's answer is kept.)
-            has_rows = m and len(lam) == nv + m
-            multipliers = lam.tolist()[nv:] if has_rows else [0.0] * len(short)
+            # daqp's working set: rows with a non-zero multiplier are at their bound. (None
+            # of these rows' multipliers after a fallback, or when stage 1's answer is kept.)
+            offset = nv if m and len(lam) == nv + m else -1
+            step_kernels.row_report(
+                A,
+                h_rows,
+                dq,
+                lam,
+                offset,
+                self._starts,
+                self._stops,
+                stack.short,
+                self._worst,
+                self._at_bound,
+            )
             active_names, short_guidance, active_safety = [], [], []
-            for name, start, stop, is_safety in stack.owners:
-                worst = max(short[start:stop], default=0.0)
-                shortfalls[name] = worst if worst > 0.0 else 0.0
-                if any(multipliers[start:stop]):  # any non-zero (−0.0 is zero)
+            for (name, _, _, is_safety), worst, at_bound in zip(
+                stack.owners, self._worst.tolist(), self._at_bound.tolist(), strict=True
+            ):
+                shortfalls[name] = worst
+                if at_bound:
                     active_names.append(name)
                     if is_safety:
                         active_safety.append(name)

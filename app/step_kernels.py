@@ -235,6 +235,44 @@ def joint_box(
         box[1, i] = lower
 
 
+@njit(cache=True)
+def row_report(
+    A: np.ndarray,
+    h: np.ndarray,
+    dq: np.ndarray,
+    multipliers: np.ndarray,
+    offset: int,
+    starts: np.ndarray,
+    stops: np.ndarray,
+    short: np.ndarray,
+    worst: np.ndarray,
+    active: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """What the solved step gave up, fixture by fixture.
+
+    short (m,) = h − A Δq, each row's shortfall [m or rad] (≤ 0 when met). For each fixture s
+    owning rows starts[s]:stops[s]: worst[s] = max(0, its largest shortfall), and active[s]
+    whether any of its rows has a non-zero multiplier in daqp's multipliers[offset + row]
+    (a row at its bound; offset < 0: no multipliers of these rows, none active).
+    """
+    m, nv = A.shape
+    for i in range(m):
+        total = 0.0
+        for j in range(nv):
+            total += A[i, j] * dq[j]
+        short[i] = h[i] - total
+    for s in range(starts.shape[0]):
+        largest = 0.0
+        at_bound = False
+        for i in range(starts[s], stops[s]):
+            if short[i] > largest:
+                largest = short[i]
+            if offset >= 0 and multipliers[offset + i] != 0.0:  # −0.0 is zero
+                at_bound = True
+        worst[s] = largest
+        active[s] = at_bound
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel, so a control loop never waits for one."""
     R = np.eye(3).reshape(9)
@@ -248,3 +286,5 @@ def warm_up() -> None:
     # The box is the first columns of the row stack's bounds: a strided view, as here.
     box = np.zeros((2, 24))[:, :6]
     joint_box(limits, np.zeros(6), 0.95, 0.006, np.zeros(6), math.inf, box)
+    slots = np.array([0, 1]), np.array([1, 2])
+    row_report(J, dx, dx, np.zeros(12), 6, *slots, dx, np.zeros(2), np.zeros(2, dtype=np.bool_))

@@ -225,5 +225,28 @@ def test_warm_up_compiles_every_kernel() -> None:
         step_kernels.weighted_rotation,
         step_kernels.objective,
         step_kernels.joint_box,
+        step_kernels.row_report,
     ):
         assert kernel.signatures, kernel
+
+
+@KERNELS
+@given(st.integers(0, 2**32 - 1), st.booleans())
+def test_row_report_is_the_per_fixture_loop(seed: int, with_multipliers: bool) -> None:
+    rng = np.random.default_rng(seed)
+    nv, bounds = 6, [0, 3, 3, 7, 12]  # four fixtures, one of them with no rows
+    m = bounds[-1]
+    A, dq = rng.normal(size=(m, nv)), rng.normal(size=nv) * 1e-3
+    h = A @ dq + rng.choice([0.0, 1e-6, -1e-6], size=m)  # met exactly, short, or to spare
+    lam = np.zeros(nv + m)
+    lam[nv:] = rng.choice([0.0, -0.0, 0.3], size=m)
+    starts, stops = np.array(bounds[:-1]), np.array(bounds[1:])
+    short, worst = np.zeros(m), np.zeros(4)
+    active = np.zeros(4, dtype=np.bool_)
+    step_kernels.row_report(
+        A, h, dq, lam, nv if with_multipliers else -1, starts, stops, short, worst, active
+    )
+    np.testing.assert_allclose(short, h - A @ dq, rtol=0, atol=1e-16)  # summation order
+    for s, (start, stop) in enumerate(zip(starts, stops, strict=True)):
+        assert worst[s] == max(0.0, max(short[start:stop], default=0.0))
+        assert active[s] == (with_multipliers and bool(np.any(lam[nv + start : nv + stop] != 0)))
