@@ -307,6 +307,12 @@ class Push:
         """Time the push is over, s."""
         return self.start + self.duration
 
+    @functools.cached_property
+    def offset_xyz(self) -> tuple[float, float, float]:
+        """``offset`` as three Python floats, m (for the scalar path)."""
+        x, y, z = self.offset.tolist()
+        return (x, y, z)
+
     def weight(self, t: float) -> float:
         """Fraction of ``offset`` applied at time ``t`` (s), in [0, 1]."""
         u = (t - self.start) / self.duration
@@ -360,6 +366,28 @@ class Tremor:
                 mean_square = _asymptotic_mean_square(self.frequencies[axis], self.phases[axis])
                 self.component_amplitudes[axis] = self.amplitude / math.sqrt(mean_square)
         self._omega = 2.0 * math.pi * self.frequencies
+        # The scalar path's constants as Python floats: per axis its amplitude and its
+        # components' (angular frequency [rad/s], phase [rad]).
+        self._axes = tuple(
+            (float(amplitude), tuple(zip(omega, phase, strict=True)))
+            for amplitude, omega, phase in zip(
+                self.component_amplitudes.tolist(),
+                self._omega.tolist(),
+                self.phases.tolist(),
+                strict=True,
+            )
+        )
+
+    def at(self, t: float) -> tuple[float, float, float]:
+        """Tremor displacement at one time ``t`` (s), m, world frame, as three floats.
+
+        The 500 Hz path: the same operations as the array path, in the same order, on Python
+        floats (each numpy call on a 3×3 array costs more than its arithmetic).
+        """
+        if self.amplitude == 0.0:
+            return (0.0, 0.0, 0.0)
+        x, y, z = (amplitude * _sum_of_sines(components, t) for amplitude, components in self._axes)
+        return (x, y, z)
 
     def __call__(self, t: float | np.ndarray) -> np.ndarray:
         """Tremor displacement, m, world frame.
@@ -370,20 +398,21 @@ class Tremor:
         Returns:
             (3,) for scalar ``t``, (N, 3) for an array.
         """
-        if type(t) is float:  # the 500 Hz path: the same operations, fewer temporaries
-            if self.amplitude == 0.0:
-                return np.zeros(3)
-            angles = self._omega * t
-            angles += self.phases
-            np.sin(angles, out=angles)
-            displacement = angles.sum(axis=-1)
-            displacement *= self.component_amplitudes
-            return displacement
+        if type(t) is float:
+            return np.array(self.at(t))
         times = np.asarray(t, dtype=float)
         if self.amplitude == 0.0:
             return np.zeros((*times.shape, 3))
         angles = times[..., None, None] * self._omega + self.phases  # (..., 3, K)
         return np.sin(angles).sum(axis=-1) * self.component_amplitudes
+
+
+def _sum_of_sines(components: tuple[tuple[float, float], ...], t: float) -> float:
+    """Σ sin(ω_k t + φ_k), summed left to right as numpy's reduction over the components."""
+    total = 0.0
+    for omega, phase in components:
+        total += math.sin(omega * t + phase)
+    return total
 
 
 def _asymptotic_mean_square(frequencies: np.ndarray, phases: np.ndarray) -> float:
@@ -486,18 +515,31 @@ class _Perturbed(Operator):
                 )
 
     @abc.abstractmethod
-    def nominal_pose(self, t: float) -> HandlePose:
-        """Handle pose at ``t`` (s) without tremor or pushes."""
+    def _nominal(self, t: float) -> tuple[tuple[float, float, float], np.ndarray]:
+        """Nominal position at a checked time ``t`` (s), m as three floats, and a new wxyz."""
 
-    def perturbation(self, t: float) -> np.ndarray:
-        """Tremor plus push displacement at ``t`` (s), (3,) m, world frame."""
-        t = _check_time(t)
-        displacement = self.tremor(t)
+    def nominal_pose(self, t: float) -> HandlePose:
+        """Handle pose at ``t`` (s) without tremor or pushes.
+
+        Raises:
+            InvalidPoseError: If ``t`` is not a finite number ≥ 0.
+        """
+        position, wxyz = self._nominal(_check_time(t))
+        return HandlePose._trusted(np.array(position), wxyz)
+
+    def _displacement(self, t: float) -> tuple[float, float, float]:
+        """Tremor plus push displacement at a checked time ``t`` (s), m, as three floats."""
+        x, y, z = self.tremor.at(t)
         for push in self.pushes:
             weight = push.weight(t)
             if weight != 0.0:
-                displacement = displacement + weight * push.offset
-        return displacement
+                ox, oy, oz = push.offset_xyz
+                x, y, z = x + weight * ox, y + weight * oy, z + weight * oz
+        return x, y, z
+
+    def perturbation(self, t: float) -> np.ndarray:
+        """Tremor plus push displacement at ``t`` (s), (3,) m, world frame."""
+        return np.array(self._displacement(_check_time(t)))
 
     def handle_pose(self, t: float) -> HandlePose:
         """Nominal pose plus tremor and pushes (translation only) at ``t`` (s).
@@ -511,8 +553,11 @@ class _Perturbed(Operator):
         Raises:
             InvalidPoseError: If ``t`` is not a finite number ≥ 0.
         """
-        nominal = self.nominal_pose(t)
-        return HandlePose._trusted(nominal.position + self.perturbation(t), nominal.wxyz.copy())
+        # Python floats for the 3-vectors: one array at the end instead of a numpy call per sum.
+        t = _check_time(t)
+        (x, y, z), wxyz = self._nominal(t)
+        dx, dy, dz = self._displacement(t)
+        return HandlePose._trusted(np.array((x + dx, y + dy, z + dz)), wxyz)
 
 
 class StaticOperator(_Perturbed):
@@ -551,16 +596,20 @@ class StaticOperator(_Perturbed):
         )
         self._duration = _float(duration, "duration", minimum=0.0)
         self._check_pushes_fit(self._duration)
+        # The held pose as `HandlePose` hands it out (the quaternion normalised once more).
+        held = HandlePose(position=self._pose.position, wxyz=self._pose.wxyz)
+        x, y, z = held.position.tolist()
+        self._held_xyz = (x, y, z)
+        self._held_wxyz = held.wxyz
 
     @property
     def duration(self) -> float:
         """Script duration, s."""
         return self._duration
 
-    def nominal_pose(self, t: float) -> HandlePose:
-        """The held pose (for any valid ``t``, s)."""
-        _check_time(t)
-        return HandlePose(position=self._pose.position, wxyz=self._pose.wxyz)  # fresh copy
+    def _nominal(self, t: float) -> tuple[tuple[float, float, float], np.ndarray]:
+        """The held pose (for any valid ``t``, s), a fresh quaternion."""
+        return self._held_xyz, self._held_wxyz.copy()
 
 
 @dataclass(frozen=True)
@@ -579,6 +628,18 @@ class _Segment:
     def rotates(self) -> bool:
         """Whether the segment turns at all (rotvec ≠ 0)."""
         return bool(np.any(self.rotvec))
+
+    @functools.cached_property
+    def xyz0(self) -> tuple[float, float, float]:
+        """``p0`` as three Python floats, m."""
+        x, y, z = self.p0.tolist()
+        return (x, y, z)
+
+    @functools.cached_property
+    def xyz1(self) -> tuple[float, float, float]:
+        """``p1`` as three Python floats, m."""
+        x, y, z = self.p1.tolist()
+        return (x, y, z)
 
 
 class WaypointOperator(_Perturbed):
@@ -692,27 +753,25 @@ class WaypointOperator(_Perturbed):
         """Time until the last waypoint is reached plus its pause and the final hold, s."""
         return self._duration
 
-    def nominal_pose(self, t: float) -> HandlePose:
-        """Scripted pose at ``t`` (s) without tremor or pushes.
-
-        Raises:
-            InvalidPoseError: If ``t`` is not a finite number ≥ 0.
-        """
-        t = _check_time(t)
+    def _nominal(self, t: float) -> tuple[tuple[float, float, float], np.ndarray]:
+        """Scripted position (m, three floats) and a new wxyz at a checked time ``t`` (s)."""
         index = bisect.bisect_right(self._starts, t) - 1
         if index < 0:
-            return HandlePose._trusted(self._start.position.copy(), self._start.wxyz.copy())
+            x, y, z = self._start.position.tolist()
+            return (x, y, z), self._start.wxyz.copy()
         segment = self._segments[index]
         elapsed = t - segment.t_start
         if elapsed >= segment.length:
-            return HandlePose._trusted(segment.p1.copy(), segment.q1.copy())
+            return segment.xyz1, segment.q1.copy()
         s = elapsed / segment.length
-        position = (1.0 - s) * segment.p0 + s * segment.p1
+        r = 1.0 - s  # (1 − s)·p0 + s·p1, per coordinate
+        (x0, y0, z0), (x1, y1, z1) = segment.xyz0, segment.xyz1
+        position = (r * x0 + s * x1, r * y0 + s * y1, r * z0 + s * z1)
         if segment.rotates:
             wxyz = quat_mul(segment.q0, quat_from_rotvec(s * segment.rotvec))
         else:  # a pure translation: q0 ⊗ exp(0) is q0
             wxyz = segment.q0.copy()
-        return HandlePose._trusted(position, wxyz)
+        return position, wxyz
 
 
 # --------------------------------------------------------------------------------------------
