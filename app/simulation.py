@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+from numba import njit
 
 from .errors import InvalidPoseError
 from .model import FOOTPRINT_GEOM
@@ -18,6 +19,41 @@ MAX_REFERENCE_LEAD = ServoSettings().max_reference_lead
 #: Contact force [N] above which the servo's inertia feed-forward is off: a touch (landing on
 #: the skin) keeps it, a scan's steady press (5 N) does not.
 FEEDFORWARD_CONTACT_FORCE = 1.0
+
+
+@njit(cache=True)
+def servo_set_point(
+    dq: np.ndarray,
+    q_ref: np.ndarray,
+    qpos: np.ndarray,
+    max_lead: float,
+    lead_half: np.ndarray,
+    ctrl: np.ndarray,
+    dq_prev: np.ndarray,
+    acc_scale: float,
+    acc: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """The servo law's arithmetic of one control period, in place (one call instead of nine).
+
+    q_ref += dq, its lead on qpos bounded to ±max_lead [rad] (all of q_ref re-set from the
+    clipped lead when any joint exceeds it); ctrl = q_ref + dq·lead_half, the set point;
+    acc = (dq − dq_prev)·acc_scale, the reference's acceleration [rad/s²] times the
+    feed-forward; dq_prev = dq. The IEEE operations of the numpy expressions, in their order.
+    """
+    n = dq.shape[0]
+    blocked = False
+    for i in range(n):
+        q_ref[i] += dq[i]
+        if abs(q_ref[i] - qpos[i]) > max_lead:
+            blocked = True
+    if blocked:  # rare: only a blocked arm gets here
+        for i in range(n):
+            lead = min(max(q_ref[i] - qpos[i], -max_lead), max_lead)
+            q_ref[i] = qpos[i] + lead
+    for i in range(n):
+        ctrl[i] = q_ref[i] + dq[i] * lead_half[i]
+        acc[i] = (dq[i] - dq_prev[i]) * acc_scale
+        dq_prev[i] = dq[i]
 
 
 class Simulation:
@@ -89,10 +125,21 @@ class Simulation:
         # Per-step buffers and MjData views, made once (an MjData attribute is a new array
         # object at every access).
         self._lead_half = self._lead - 0.5
-        self._set_point = np.zeros(model.nv)
         self._qpos, self._ctrl = self.data.qpos, self.data.ctrl
         self._qfrc_applied = self.data.qfrc_applied
         self._acc_scale = self._feedforward / self.control_dt**2
+        # Compiled (or loaded from numba's cache) now, not in the first control period.
+        servo_set_point(
+            self._dq_prev,
+            self._q_ref.copy(),
+            self._qpos,
+            1.0,
+            self._lead_half,
+            np.zeros(model.nv),
+            np.zeros(model.nv),
+            0.0,
+            np.zeros(model.nv),
+        )
 
     @property
     def time(self) -> float:
@@ -102,7 +149,7 @@ class Simulation:
     @property
     def q(self) -> np.ndarray:
         """Measured joint positions in [rad] (a copy)."""
-        return self.data.qpos.copy()
+        return self._qpos.copy()
 
     @property
     def qdot(self) -> np.ndarray:
@@ -125,28 +172,26 @@ class Simulation:
         """Track the joint increment dq [rad] over one control period."""
         # The reference integrates the increments (UR's servoj tracks absolute targets), so a
         # steady load (gravity error, contact) leaves no steady error; the lead is bounded so a
-        # blocked arm cannot wind it up.
-        q_ref = self._q_ref
-        q_ref += dq
-        lead = q_ref - self._qpos
-        max_lead = self._max_lead
-        if max(map(abs, lead.tolist())) > max_lead:  # rare: only a blocked arm gets here
-            np.clip(lead, -max_lead, max_lead, out=lead)
-            q_ref[:] = self._qpos + lead
-        # Set point at mid-period: moving exactly at Δq/Δt, the position error averages to zero.
-        set_point = self._set_point
-        np.multiply(dq, self._lead_half, out=set_point)
-        np.add(q_ref, set_point, out=self._ctrl)
-        if self._feedforward and not self._probe_touches():
+        # blocked arm cannot wind it up. Set point at mid-period: moving exactly at Δq/Δt, the
+        # position error averages to zero.
+        touches = self._feedforward and self._probe_touches()  # the kernel changes no contact
+        servo_set_point(
+            np.asarray(dq, dtype=float),
+            self._q_ref,
+            self._qpos,
+            self._max_lead,
+            self._lead_half,
+            self._ctrl,
+            self._dq_prev,
+            self._acc_scale,
+            self._acc,
+        )
+        if self._feedforward and not touches:
             # Inertia feed-forward: the torque M(q)·q̈_ref that gives the reference's change of
             # speed over this period, so the PD only corrects what the model gets wrong.
-            acc = self._acc
-            np.subtract(dq, self._dq_prev, out=acc)
-            acc *= self._acc_scale
-            mujoco.mj_mulM(self.model, self.data, self._qfrc_applied, acc)
+            mujoco.mj_mulM(self.model, self.data, self._qfrc_applied, self._acc)
         elif self._feedforward:
             self._qfrc_applied[:] = 0.0
-        self._dq_prev[:] = dq
         mujoco.mj_step(self.model, self.data, nstep=self.substeps)
         self._contact_force = None
 

@@ -6,7 +6,7 @@ import pytest
 from app.errors import InvalidPoseError
 from app.model import load_model
 from app.session import Session
-from app.simulation import Simulation
+from app.simulation import Simulation, servo_set_point
 
 SKIN_Z = 0.100  # flat phantom surface [m]
 
@@ -68,3 +68,26 @@ def test_control_rate_must_divide_the_physics_rate() -> None:
         Simulation(model, control_rate=300.0)
     with pytest.raises(InvalidPoseError, match="q0"):
         Simulation(model).reset(np.array([0, 0, np.nan, 0, 0, 0]))
+
+
+@pytest.mark.parametrize("blocked", [False, True])
+def test_servo_set_point_kernel_is_the_numpy_servo_law(blocked: bool) -> None:
+    rng = np.random.default_rng(7 + blocked)
+    max_lead = 0.01
+    for _ in range(200):
+        dq, qpos, lead_half, dq_prev = (rng.normal(0.0, 0.003, 6) for _ in range(4))
+        q_ref = qpos + rng.uniform(-0.008, 0.008, 6)
+        if blocked:
+            q_ref[rng.integers(6)] += 0.02 * rng.choice([-1.0, 1.0])
+        acc_scale = float(rng.uniform(0.0, 3e5))
+        # The former numpy expressions.
+        ref = q_ref + dq
+        lead = ref - qpos
+        if np.max(np.abs(lead)) > max_lead:
+            ref = qpos + np.clip(lead, -max_lead, max_lead)
+        expected = (ref, ref + dq * lead_half, (dq - dq_prev) * acc_scale, dq)
+        ctrl, acc = np.zeros(6), np.zeros(6)
+        servo_set_point(dq, q_ref, qpos, max_lead, lead_half, ctrl, dq_prev, acc_scale, acc)
+        for got, want in zip((q_ref, ctrl, acc, dq_prev), expected, strict=True):
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
+            np.testing.assert_array_equal(got, want)  # in fact the same IEEE operations
