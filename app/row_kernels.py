@@ -21,6 +21,20 @@ from numba import njit
 
 #: Below this a row's norm is taken as zero (the row is left unscaled).
 TINY = 1e-9
+#: Samples per block of a curve's table (`sample_blocks`).
+BLOCK = 32
+
+
+def sample_blocks(samples: np.ndarray) -> np.ndarray:
+    """``(ceil(N / BLOCK), 4)``: per block of BLOCK consecutive samples (``(N, 3)`` [m]) the
+    centre of its bounding box and the radius [m] of a ball about it holding them all."""
+    blocks = []
+    for start in range(0, len(samples), BLOCK):
+        chunk = samples[start : start + BLOCK]
+        centre = 0.5 * (chunk.min(axis=0) + chunk.max(axis=0))
+        radius = float(np.sqrt(((chunk - centre) ** 2).sum(axis=1)).max())
+        blocks.append((*centre.tolist(), radius * (1.0 + 1e-12) + 1e-15))
+    return np.array(blocks, dtype=float).reshape(-1, 4)
 
 
 @njit(cache=True, error_model="numpy")
@@ -191,10 +205,74 @@ def _piece(s: float, breaks: np.ndarray, E: np.ndarray, out: np.ndarray) -> None
 
 
 @njit(cache=True, error_model="numpy")
+def _sample_value(p: np.ndarray, samples: np.ndarray, samples_sq: np.ndarray, j: int) -> float:
+    """``‖γ_j‖² − 2 γ_j·p``: the squared distance to sample j, less ‖p‖²."""
+    return samples_sq[j] - 2.0 * (
+        samples[j, 0] * p[0] + samples[j, 1] * p[1] + samples[j, 2] * p[2]
+    )
+
+
+@njit(cache=True, error_model="numpy")
+def closest_sample(
+    p: np.ndarray, samples: np.ndarray, samples_sq: np.ndarray, blocks: np.ndarray
+) -> int:
+    """``np.argmin(samples_sq − 2 samples @ p)``: the first of the smallest, or the first NaN.
+
+    Blocks whose ball (`sample_blocks`) lies farther from p than the best sample so far, by
+    more than the rounding of the values, cannot hold the minimum or a tie with it, and are
+    skipped: the block nearest p is searched first, then the others in order. A point that is
+    not finite, or so large that the values could overflow, is searched sample by sample.
+
+    Args:
+        p: ``(3,)`` query point [m].
+        samples: ``(N, 3)`` the table [m]; samples_sq ``(N,)`` its squared norms [m²].
+        blocks: ``(ceil(N / BLOCK), 4)`` the blocks' balls, `sample_blocks`.
+    """
+    n = samples.shape[0]
+    p_sq = p[0] * p[0] + p[1] * p[1] + p[2] * p[2]
+    if not p_sq < 1e200:  # NaN, inf or huge: numpy's argmin, the first NaN included
+        j, best = 0, _sample_value(p, samples, samples_sq, 0)
+        for index in range(n):
+            value = _sample_value(p, samples, samples_sq, index)
+            if value != value:
+                return index
+            if value < best:
+                best, j = value, index
+        return j
+    count = blocks.shape[0]
+    bound = np.empty(count)  # a lower bound of each block's values
+    first, reach = 0, 0.0
+    for b in range(count):
+        cx, cy, cz, radius = blocks[b, 0], blocks[b, 1], blocks[b, 2], blocks[b, 3]
+        dx, dy, dz = cx - p[0], cy - p[1], cz - p[2]
+        gap = max(math.sqrt(dx * dx + dy * dy + dz * dz) - radius, 0.0)
+        bound[b] = gap * gap - p_sq
+        if bound[b] < bound[first]:
+            first = b
+        reach = max(reach, math.sqrt(cx * cx + cy * cy + cz * cz) + radius)  # ≥ every ‖γ_j‖
+    margin = 1e-10 * (1.0 + p_sq + reach * reach)  # far above the values' rounding
+    j = first * BLOCK
+    best = _sample_value(p, samples, samples_sq, j)
+    for index in range(j + 1, min(j + BLOCK, n)):
+        value = _sample_value(p, samples, samples_sq, index)
+        if value < best:
+            best, j = value, index
+    for b in range(count):
+        if b == first or bound[b] > best + margin:
+            continue
+        for index in range(b * BLOCK, min(b * BLOCK + BLOCK, n)):
+            value = _sample_value(p, samples, samples_sq, index)
+            if value < best or (value == best and index < j):
+                best, j = value, index
+    return j
+
+
+@njit(cache=True, error_model="numpy")
 def curve_closest(
     p: np.ndarray,
     samples: np.ndarray,
     samples_sq: np.ndarray,
+    blocks: np.ndarray,
     grid: np.ndarray,
     breaks: np.ndarray,
     E: np.ndarray,
@@ -203,13 +281,14 @@ def curve_closest(
 ) -> None:
     """The curve fixture's closest point (`CurveFixture.closest`), into ``found``.
 
-    Global search over the sampled table (smallest ``‖γ_j‖² − 2 γ_j·p``, the first if tied),
-    then safeguarded Newton (rtsafe, at most 40 steps) on ``½‖γ(s) − p‖²`` in the bracket of
-    the best sample, stopping when a step is below ``1e-13 (1 + length)``.
+    Global search over the sampled table (smallest ``‖γ_j‖² − 2 γ_j·p``, the first if tied:
+    `closest_sample`), then safeguarded Newton (rtsafe, at most 40 steps) on ``½‖γ(s) − p‖²``
+    in the bracket of the best sample, stopping when a step is below ``1e-13 (1 + length)``.
 
     Args:
         p: ``(3,)`` query point [m].
         samples: ``(N, 3)`` the curve at ``grid`` [m]; samples_sq ``(N,)`` their squared norms.
+        blocks: The table's blocks (`sample_blocks`).
         grid: ``(N,)`` the sampled parameters [m].
         breaks: ``(pieces + 1,)`` the polynomial pieces' breakpoints [m].
         E: ``(pieces, 3, degree + 1, 3)`` the pieces' coefficients (`CurveFixture._rebuild`).
@@ -217,17 +296,7 @@ def curve_closest(
         found: ``(10,)`` output: p, then u [m], γ(u) [m] and the unit tangent γ'/‖γ'‖.
     """
     px, py, pz = p[0], p[1], p[2]
-    j = 0
-    best = np.inf
-    for index in range(samples.shape[0]):
-        value = samples_sq[index] - 2.0 * (
-            samples[index, 0] * px + samples[index, 1] * py + samples[index, 2] * pz
-        )
-        if value != value:  # numpy's argmin: the first NaN
-            j = index
-            break
-        if value < best or index == 0:
-            best, j = value, index
+    j = closest_sample(p, samples, samples_sq, blocks)
     last = grid.shape[0] - 1
     a, b, s = grid[max(j - 1, 0)], grid[min(j + 1, last)], grid[j]
     tol = 1e-13 * (1.0 + length)
@@ -319,6 +388,7 @@ def curve_rows(
     p: np.ndarray,
     samples: np.ndarray,
     samples_sq: np.ndarray,
+    blocks: np.ndarray,
     grid: np.ndarray,
     breaks: np.ndarray,
     E: np.ndarray,
@@ -335,7 +405,7 @@ def curve_rows(
     The radius is ``eps``, or with a non-empty ``eps_table`` (``(N,)`` [m], on ``grid``) its
     linear interpolation at u (``np.interp``). Other arguments as in those two kernels.
     """
-    curve_closest(p, samples, samples_sq, grid, breaks, E, length, found)
+    curve_closest(p, samples, samples_sq, blocks, grid, breaks, E, length, found)
     radius = eps if eps_table.shape[0] == 0 else np.interp(found[3], grid, eps_table)
     w = np.empty(3)
     for axis in range(3):
@@ -401,8 +471,13 @@ def warm_up() -> None:
     E = np.zeros((1, 3, 2, 3))
     found, cs = np.zeros(10), np.ones((2, 2))
     rcm_rows(p, np.eye(3), 2, p, 1.0, cs, L[:2], h[:1])
+    blocks, breaks = sample_blocks(samples), np.array([0.0, 1.0])
+    closest_sample(p, samples, grid, blocks)
+    curve_closest(p, samples, grid, blocks, grid, breaks, E, 1.0, found)
     for table in (np.zeros(0), grid):
-        curve_rows(p, samples, grid, grid, grid[::3], E, 1.0, 1.0, table, cs, L[:2], h[:1], found)
+        curve_rows(
+            p, samples, grid, blocks, grid, breaks, E, 1.0, 1.0, table, cs, L[:2], h[:1], found
+        )
 
 
 warm_up()

@@ -14,8 +14,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from numba.core.registry import CPUDispatcher
 from scipy.spatial.transform import Rotation
 
+import app.row_kernels
+from app.exercise import list_exercises
 from app.fixtures import (
     CurveFixture,
     DirectionFixture,
@@ -27,8 +30,9 @@ from app.fixtures import (
 )
 from app.fixtures.polygon import polygon_normals
 from app.model import load_model, site_id
-from app.row_kernels import fill_stack
+from app.row_kernels import closest_sample, fill_stack, sample_blocks
 from app.row_stack import HARD, SOFT, RowStack
+from app.session import Session
 
 SEEDS = st.integers(min_value=0, max_value=2**31 - 1)
 
@@ -389,7 +393,7 @@ def test_direction_kernel_degenerate_rows() -> None:
 
 def _former_search(fixture: CurveFixture, p: np.ndarray) -> tuple[float, list, list]:
     """`CurveFixture._search` before app.row_kernels (numpy and Python floats)."""
-    samples, samples_sq, grid_array, breaks_array, E, length = fixture._kernel_args[:6]
+    samples, samples_sq, _, grid_array, breaks_array, E, length = fixture._kernel_args[:7]
     grid, breaks = grid_array.tolist(), breaks_array.tolist()
     exps = np.arange(E.shape[2], dtype=float)
 
@@ -459,11 +463,32 @@ def test_curve_search_and_rows_are_the_former_ones(seed: int) -> None:
     np.testing.assert_allclose(h_out, h, rtol=0, atol=1e-15)
 
 
+@settings(max_examples=100, derandomize=True, deadline=None)
+@given(SEEDS)
+def test_closest_sample_is_numpys_argmin(seed: int) -> None:
+    """The blocked search gives np.argmin's index: near and far points, ties (repeated and
+    mirrored samples), tables not a multiple of the block, and points that are not finite."""
+    rng = np.random.default_rng(seed)
+    count = int(rng.integers(1, 300))
+    samples = np.cumsum(rng.normal(scale=1e-3, size=(count, 3)), axis=0) + rng.normal(size=3)
+    if seed % 3 == 0:  # exact ties: repeated samples, and samples mirrored about p
+        samples[rng.integers(count, size=count // 3)] = samples[0]
+    samples = np.ascontiguousarray(samples)
+    p = samples[int(rng.integers(count))] + rng.normal(scale=10.0 ** rng.uniform(-6, 1), size=3)
+    if seed % 3 == 1:
+        samples[-1] = 2 * p - samples[0]  # as far from p as samples[0]
+    samples_sq = np.einsum("ij,ij->i", samples, samples)
+    blocks = sample_blocks(samples)
+    for q in (p, p * [1, 1, np.nan], p * [np.inf, 1, 1], p * 1e160, samples[-1].copy()):
+        expected = int(np.argmin(samples_sq - 2.0 * (samples @ q)))
+        assert closest_sample(q, samples, samples_sq, blocks) == expected
+
+
 def test_curve_capped_radius_is_used() -> None:
     fixture = _CURVES[2]
     table = fixture._eps_table
     assert table is not None and table.min() < 1e-3  # the cap binds somewhere
-    u = float(fixture._kernel_args[2][int(np.argmin(table))])
+    u = float(fixture._kernel_args[3][int(np.argmin(table))])
     p = fixture.spline(u) + [0, 0, 1e-4]
     H_out, h_out = np.zeros((8, 6)), np.zeros(8)
     fixture.bind_rows(H_out, h_out)(p, np.eye(3))
@@ -509,3 +534,15 @@ def test_empty_stack_fills_the_head(model: mujoco.MjModel) -> None:
     np.testing.assert_allclose(
         stack.head_product, stack.head @ arm.jacobian("probe_tip"), rtol=0, atol=1e-13
     )
+
+
+def test_the_loop_compiles_nothing() -> None:
+    """Every shipped exercise runs on the kernels compiled at import (`warm_up`): a compilation
+    mid-run would stall the 500 Hz loop for seconds."""
+    kernels = [k for k in vars(app.row_kernels).values() if isinstance(k, CPUDispatcher)]
+    before = [len(k.signatures) for k in kernels]
+    for name in list_exercises():
+        session = Session.load(name)
+        for _ in range(20):
+            session.step()
+    assert [len(k.signatures) for k in kernels] == before
