@@ -25,7 +25,7 @@ from .errors import ExerciseError
 from .rotations import rotation_angle
 
 
-@dataclass
+@dataclass(slots=True)
 class _Running:
     """Welford running mean and variance, plus the largest magnitude."""
 
@@ -89,6 +89,11 @@ class StratusMeter:
         self._axes = np.vstack((self.direction, axial_axis, elevation_axis))
         self._line_in_axial = float(self.direction @ axial_axis)
         self._line_in_elevation = float(self.direction @ elevation_axis)
+        # Buffers of `update`, made once: the offset from the line's point [m], its projection
+        # on the three axes [m], and the elementwise product of R_ideal and R (`rotation_angle`).
+        self._offset = np.zeros(3)
+        self._projection = np.zeros(3)
+        self._products = np.zeros((3, 3))
         self.frequency = frequency
         self.sound_speed = sound_speed
         self.start = start
@@ -99,10 +104,12 @@ class StratusMeter:
 
     def update(self, t: float, p_world_probe: np.ndarray, R_world_probe: np.ndarray) -> None:
         """Add the pose at time t [s] (position [m], rotation matrix)."""
-        along, axial_raw, elevation_raw = (self._axes @ (p_world_probe - self.point)).tolist()
+        np.subtract(p_world_probe, self.point, out=self._offset)
+        np.matmul(self._axes, self._offset, out=self._projection)
+        along, axial_raw, elevation_raw = self._projection.tolist()
         axial = axial_raw - along * self._line_in_axial
         elevational = elevation_raw - along * self._line_in_elevation
-        rotation = rotation_angle(self.R_ideal, R_world_probe)
+        rotation = rotation_angle(self.R_ideal, R_world_probe, products=self._products)
         self.last = (axial, elevational, rotation)
         if t < self.start:
             return

@@ -33,7 +33,7 @@ from app.operators import (
 )
 from app.prediction import CommandPredictor
 from app.recording import STATUS_CODES
-from app.rotations import quat_from_rotvec, quat_mul, rotate_world, rotation_angle
+from app.rotations import quat_from_rotvec, quat_mul, rotate_world
 from app.session import Session
 from app.simulation import FEEDFORWARD_CONTACT_FORCE, Simulation
 from app.stratus import StratusMeter
@@ -99,7 +99,7 @@ def reference_stratus_update(meter: StratusMeter, t: float, p: np.ndarray, R: np
     along, axial_raw, elevation_raw = (meter._axes @ (p - meter.point)).tolist()
     axial = axial_raw - along * meter._line_in_axial
     elevational = elevation_raw - along * meter._line_in_elevation
-    rotation = rotation_angle(meter.R_ideal, R)
+    rotation = math.acos(min(1.0, max(-1.0, (float((meter.R_ideal * R).sum()) - 1.0) / 2.0)))
     meter.last = (axial, elevational, rotation)
     if t < meter.start:
         return
