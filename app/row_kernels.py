@@ -193,15 +193,12 @@ def _piece(s: float, breaks: np.ndarray, E: np.ndarray, out: np.ndarray) -> None
             lo = mid + 1
     i = min(max(lo - 1, 0), breaks.shape[0] - 2)
     ds = s - breaks[i]
-    powers = np.empty(E.shape[2])
-    for q in range(E.shape[2]):
-        powers[q] = ds ** float(q)
-    for order in range(3):
-        for axis in range(3):
-            total = 0.0
-            for q in range(E.shape[2]):
-                total += powers[q] * E[i, order, q, axis]
-            out[order, axis] = total
+    out[...] = 0.0
+    for q in range(E.shape[2]):  # each sum in the order of q, as ``ds ** q @ E[i]``
+        power = ds ** float(q)
+        for order in range(3):
+            for axis in range(3):
+                out[order, axis] += power * E[i, order, q, axis]
 
 
 @njit(cache=True, error_model="numpy")
