@@ -240,38 +240,53 @@ class Session:
     def step(self) -> StepResult:
         """One control cycle: handle → QP → joint servos → physics, recorded."""
         t_start = time.perf_counter()
-        dt = self.sim.control_dt
+        sim, controller, predictor = self.sim, self.controller, self.predictor
+        dt = sim.control_dt
         self._advance_handle(dt)
-        t = self.sim.time
-        q = self.sim.q
-        force = self.sim.probe_contact_force()
+        t = sim.time
+        q = sim.q
+        force = sim.probe_contact_force()
         if self.force_regulator is not None:
             self.force_regulator.update(force, dt)
         q_measured = self.realism.measure(q)
         # Without latency nothing is in flight: the prediction is the measurement, and the
         # controller's one-configuration path is the cheaper one.
-        predicting = self.controller.params.prediction and self.predictor.latency_cycles > 0
-        result = self.controller.step(
+        predicting = controller.params.prediction and predictor.latency_cycles > 0
+        handle = self._handle
+        result = controller.step(
             q_measured,
-            self._handle.position,
-            self._handle.wxyz,
-            self.predictor.predict(q_measured) if predicting else None,
+            handle.position,
+            handle.wxyz,
+            predictor.predict(q_measured) if predicting else None,
             self._dq_sent,
         )
-        self.predictor.sent(result.dq)
-        self._dq_sent = result.dq
-        p, R = self._tip_pose()
-        wxyz = self.controller.tip_wxyz  # computed by the step already
+        dq = result.dq
+        predictor.sent(dq)
+        self._dq_sent = dq
+        p, R = controller.frame_pose(TIP_SITE)
+        wxyz = controller.tip_wxyz  # computed by the step already
         if self.stratus is not None:
             self.stratus.update(t, p, R)
         self._last_time, self._last_force = t, force
-        self.sim.step(self.realism.delay(result.dq))
-        row = [t, *q.tolist(), *p.tolist(), *wxyz.tolist(), force]
+        sim.step(self.realism.delay(dq))
+        # The row in one tuple (`Recorder` columns), the fixtures' pairs in fixture order.
         errors, violations = result.errors, result.violations
+        fixture_values: list[float] = []
         for name in self._fixture_names:
-            row += (errors.get(name, 0.0), violations.get(name, 0.0))
-        row += (STATUS_CODES[result.status], result.solve_time, time.perf_counter() - t_start)
-        self.recorder.append(tuple(row))
+            fixture_values += (errors.get(name, 0.0), violations.get(name, 0.0))
+        self.recorder.append(
+            (
+                t,
+                *q.tolist(),
+                *p.tolist(),
+                *wxyz.tolist(),
+                force,
+                *fixture_values,
+                STATUS_CODES[result.status],
+                result.solve_time,
+                time.perf_counter() - t_start,
+            )
+        )
         self._last = result
         self._wall_time += time.perf_counter() - t_start
         return result

@@ -211,10 +211,12 @@ class Simulation:
 
     def _sum_contact_force(self) -> float:
         data = self.data
+        if data.ncon == 0:
+            return 0.0
         total = 0.0
-        for i in range(data.ncon):
-            contact = data.contact[i]
-            if self._footprint in (contact.geom1, contact.geom2):
+        # The contacts' geom pairs in one array (an item `data.contact[i]` costs a microsecond).
+        for i, pair in enumerate(data.contact.geom.tolist()):
+            if self._footprint in pair:
                 mujoco.mj_contactForce(self.model, data, i, self._force6)
                 total += float(self._force6[0])
         return total
