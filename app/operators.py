@@ -386,7 +386,14 @@ class Tremor:
         """
         if self.amplitude == 0.0:
             return (0.0, 0.0, 0.0)
-        x, y, z = (amplitude * _sum_of_sines(components, t) for amplitude, components in self._axes)
+        sin = math.sin
+        displacement = []
+        for amplitude, components in self._axes:
+            total = 0.0  # Σ sin(ω_k t + φ_k), left to right as numpy's sum over the components
+            for omega, phase in components:
+                total += sin(omega * t + phase)
+            displacement.append(amplitude * total)
+        x, y, z = displacement
         return (x, y, z)
 
     def __call__(self, t: float | np.ndarray) -> np.ndarray:
@@ -405,14 +412,6 @@ class Tremor:
             return np.zeros((*times.shape, 3))
         angles = times[..., None, None] * self._omega + self.phases  # (..., 3, K)
         return np.sin(angles).sum(axis=-1) * self.component_amplitudes
-
-
-def _sum_of_sines(components: tuple[tuple[float, float], ...], t: float) -> float:
-    """Σ sin(ω_k t + φ_k), summed left to right as numpy's reduction over the components."""
-    total = 0.0
-    for omega, phase in components:
-        total += math.sin(omega * t + phase)
-    return total
 
 
 def _asymptotic_mean_square(frequencies: np.ndarray, phases: np.ndarray) -> float:
