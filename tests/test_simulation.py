@@ -91,3 +91,12 @@ def test_servo_set_point_kernel_is_the_numpy_servo_law(blocked: bool) -> None:
         for got, want in zip((q_ref, ctrl, acc, dq_prev), expected, strict=True):
             np.testing.assert_allclose(got, want, rtol=0, atol=1e-15)
             np.testing.assert_array_equal(got, want)  # in fact the same IEEE operations
+
+
+def test_servo_kernel_is_compiled_once_before_the_loop() -> None:
+    """The warm-up's argument types are the loop's: no compilation in a control cycle."""
+    session = Session.load("stratus_force", overrides=["realism.latency=0.004"])
+    before = len(servo_set_point.signatures)
+    assert before >= 1
+    session.run(0.2)
+    assert len(servo_set_point.signatures) == before
