@@ -7,14 +7,17 @@ microsecond of call overhead apiece, more than the arithmetic. So the layout (wh
 which rows, their priorities, the daqp senses) is computed only when the fixture set changes
 (`Fixture.revision`, ``enabled``), and every cycle then:
 
-- rows that are affine in the frame position (`Fixture.affine_rows`: lines, planes, points) keep
-  their constant ``H`` in the stack; all of them on the controller's frame get their ``h`` from
-  one product, ``h = c − H[:, :3] p``;
-- every other fixture writes its rows in place, through a kernel bound once to its slice
-  (`Fixture.bind_rows`);
-- ``A = H J`` is one product per frame (one in all when every fixture is on the tip).
+- every fixture whose rows are not affine writes them in place, through a kernel bound once to
+  its slice (`Fixture.bind_rows`; a compiled one for directions, curves and remote centres);
+- one compiled call (`app.row_kernels.fill_stack`) does the rest on the controller's frame:
+  ``h = c − H[:, :3] p`` of the rows affine in the frame position (`Fixture.affine_rows`:
+  lines, planes, points; their constant ``H`` stays in the stack), ``A = H J`` with the head
+  rows in the same loop, the velocity damper and the bounded return;
+- rows on another frame get ``A`` from one more compiled call per frame.
 
-The numbers are those of `Fixture.rows` (tests/test_speed_rows.py).
+Each numpy call costs about a microsecond whatever its size, so a cycle costs a few calls in
+all rather than a few per fixture. The numbers are those of `Fixture.rows`
+(tests/test_speed_rows.py).
 """
 
 from __future__ import annotations
@@ -146,7 +149,7 @@ class RowStack:
             (other, head + _indices(s for s in slots if s.fixture.frame == other))
             for other in self.frames
         ]
-        self._bounds = np.array([0] + [s.stop for s in slots], dtype=np.int64)
+        self._slot_bounds = np.array([0] + [s.stop for s in slots], dtype=np.int64)
         self._no_point = np.zeros(3)
         self.short = np.empty(m)  # the caller's workspace for h − A Δq
         # Every cycle's work per slot, bound once to its rows (views made here, not per cycle).
@@ -256,7 +259,7 @@ class RowStack:
             self.c,
             self._affine_main,
             h,
-            self._bounds,
+            self._slot_bounds,
             approach,
             recovery,
         )
