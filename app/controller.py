@@ -199,13 +199,12 @@ class Controller:
     The step is a function of (q, target, fixtures, params); the mink `Configuration` held here is
     only a kinematics workspace of its own (never the simulation's `MjData`).
 
-    Speed (issue 12): a step is a few dozen small numpy and MuJoCo calls, each costing about a
-    microsecond of call overhead, more than its arithmetic. So every array is preallocated and
-    written in place (`out=`), with its views made once; the fixture rows are one stack refilled
-    in place (`RowStack`), whose head rows hold the objective's M = W·blockdiag(Rᵀ, Rᵀ), so that
-    one product with J gives both the rows on Δq and MJ (`_objective`); small products are
-    MuJoCo's (`mju_mulMatTMat`, `mju_mulMatVec`, `mju_cholFactor`: cheaper calls than numpy's
-    or LAPACK's); and three-element arithmetic is done on Python floats.
+    Speed (issue 12): the arithmetic of a step is tiny, so as numpy and MuJoCo calls it cost
+    about a microsecond of call overhead per call, more than its flops. So every array is
+    preallocated, with its views made once; the fixture rows are one stack refilled in place
+    by compiled kernels (`RowStack`, `app.row_kernels`); the objective (spring step,
+    weighting, normal equations, singularity test), the joint box and the step's report are
+    one compiled call each (`app.step_kernels`); and what is left in Python is control flow.
     """
 
     def __init__(
@@ -277,7 +276,7 @@ class Controller:
         self._starts = self._stops = np.zeros(0, dtype=np.int64)
         self._worst = np.zeros(0)
         self._at_bound = np.zeros(0, dtype=np.bool_)
-        self._stack = RowStack(nv, frame, head=6)
+        self._stack = RowStack(nv, frame)
         for fixture in self.fixtures:
             self._site_ids[fixture.frame] = site_id(model, fixture.frame)
         step_kernels.warm_up()  # compiled (or loaded) now, not in the first control cycle
@@ -385,42 +384,52 @@ class Controller:
         p, _ = self._pose(self._lin, self.frame)
         return p + dp, rotate_world(tip_wxyz, rotvec)
 
-    def _tip_task(self, position: np.ndarray, wxyz: np.ndarray) -> None:
-        """This cycle's Δx_d (`_spring_step`) and the tip's world-frame Jacobian J."""
-        self._spring_step(position, wxyz)
-        # Into its own buffer, shared with the rows through frame_jacobian.
+    def _tip_jacobian(self) -> None:
+        """The tip's world-frame Jacobian J where the step linearises, into its own buffer
+        (shared with the rows through frame_jacobian)."""
         mujoco.mj_jacSite(self.model, self._lin.data, *self._J_halves, self._frame_id)
         self._jacobians[self.frame] = self._J
 
-    def _weighted_rotation(self, head: np.ndarray) -> None:
-        """Write M = W·blockdiag(Rᵀ, Rᵀ) (world-frame motion → weighted probe-frame residual)
-        into the stack's head rows: `RowStack.fill` then gives MJ with the fixtures' rows."""
+    def _objective(
+        self, target_position: np.ndarray, target_wxyz: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """(H, f) of ½ΔqᵀHΔq + fᵀΔq for ‖W (J Δq − Δx_d)‖² + λ‖Δq‖² (after `_tip_jacobian`).
+
+        Δx_d is this cycle's spring step toward the handle (`_spring_step`). The residual is
+        expressed in the probe-tip frame (so W weighs lateral, elevational and axial motion),
+        J is the tip's world-frame Jacobian, shared with the fixture rows: with
+        M = W·blockdiag(Rᵀ, Rᵀ) and Y = MJ, H = YᵀY + λI and f = −Yᵀ M Δx_d, in one compiled
+        call (`step_kernels.tracking_objective`). H and f are the controller's buffers.
+        """
         prm = self.params
+        nv = self.model.nv
+        H, f, JtJ = self._H, self._f, self._JtJ
         if prm.weights != self._weights:
             self._w = np.asarray(prm.weights, dtype=float).reshape(6)
             self._weights = prm.weights
-        step_kernels.weighted_rotation(self._lin_tip[2], self._w, head)
-
-    def _objective(self) -> tuple[np.ndarray, np.ndarray]:
-        """(H, f) of ½ΔqᵀHΔq + fᵀΔq for ‖W (J Δq − Δx_d)‖² + λ‖Δq‖² (after `RowStack.fill`).
-
-        The residual is expressed in the probe-tip frame (so W weighs lateral, elevational and
-        axial motion), J is the tip's world-frame Jacobian, shared with the fixture rows.
-        With M = W·blockdiag(Rᵀ, Rᵀ) and Y = MJ (the stack's head product):
-        H = YᵀY + λI and f = −Yᵀ M Δx_d. H and f are the controller's buffers.
-        """
-        prm = self.params
-        stack = self._stack
-        nv = self.model.nv
-        J = self._J
-        H, f, JtJ = self._H, self._f, self._JtJ
+        p, _, R_flat = self._lin_tip
         # Far from a singularity JᵀJ − σ₀²I is positive definite, which proves σ_min(J) > σ₀
         # at a third of an eigenvalue solve's cost (σ_min(J)² is the smallest eigenvalue of
         # JᵀJ: J, not W·J, as a zero weight, an axis left to the fixtures, is not a singularity
         # of the arm); only near one is σ_min computed.
         threshold = prm.singularity_threshold if prm.singularity_damping > 0.0 else 0.0
-        far = step_kernels.objective(
-            stack.head, stack.head_product, self._dx, J, prm.damping, threshold, H, f, JtJ
+        far = step_kernels.tracking_objective(
+            p,
+            R_flat,
+            target_position,
+            target_wxyz,
+            min(prm.gain * prm.dt, 1.0),
+            prm.max_linear_speed * prm.dt,
+            prm.max_angular_speed * prm.dt,
+            self._w,
+            self._J,
+            prm.damping,
+            threshold,
+            self._dx,
+            self._lin_wxyz,
+            H,
+            f,
+            JtJ,
         )
         self._singular_value = math.inf
         if threshold > 0.0:
@@ -530,22 +539,20 @@ class Controller:
         if q_predicted is not None:
             self._kinematics(self._predicted, q_lin)
         self._jacobians.clear()
-        self._tip_task(target_position, target_wxyz)
+        self._tip_jacobian()
         if q_predicted is not None:  # the measured tip's orientation, for `tip_wxyz`
             mujoco.mju_mat2Quat(self._tip_wxyz, self.frame_pose(self.frame)[1].reshape(9))
         stack = self._stack
         stack.sync(self.fixtures, self._lin_pose)
-        self._weighted_rotation(stack.head)
         self._joint_box(q_lin, dq_previous)
         prm = self.params
-        # One product: the fixtures' rows on Δq and the objective's MJ.
         stack.fill(
             self._lin_pose,
             self.frame_jacobian,
             approach=prm.approach_fraction,
             recovery=prm.recovery_speed * prm.dt,
         )
-        H, f = self._objective()
+        H, f = self._objective(target_position, target_wxyz)
         errors, violations = self._fixture_errors()
         return self._solve(H, f, errors, violations)
 

@@ -117,56 +117,71 @@ def spring_step(
 
 
 @njit(cache=True)
-def weighted_rotation(
-    R_world_tip: np.ndarray, weights: np.ndarray, head: np.ndarray
-) -> None:  # pragma: no cover - compiled
-    """M = W·blockdiag(Rᵀ, Rᵀ) into head (6, 6): world-frame motion → weighted tip-frame residual.
-
-    weights (6,) is W's diagonal (3 position weights [1/m], 3 orientation weights [1/rad]).
-    """
-    for block in range(2):
-        offset = 3 * block
-        for i in range(3):
-            w = weights[offset + i]
-            for j in range(6):
-                head[offset + i, j] = 0.0
-            for j in range(3):
-                head[offset + i, offset + j] = R_world_tip[3 * j + i] * w
-
-
-@njit(cache=True)
-def objective(
-    M: np.ndarray,
-    Y: np.ndarray,
-    dx: np.ndarray,
+def tracking_objective(
+    p_world_tip: np.ndarray,
+    R_world_tip: np.ndarray,
+    p_world_target: np.ndarray,
+    wxyz_world_target: np.ndarray,
+    k: float,
+    linear_step: float,
+    angular_step: float,
+    weights: np.ndarray,
     J: np.ndarray,
     damping: float,
     threshold: float,
+    dx: np.ndarray,
+    wxyz_world_tip: np.ndarray,
     H: np.ndarray,
     f: np.ndarray,
     JtJ: np.ndarray,
 ) -> bool:  # pragma: no cover - compiled
-    """H = YᵀY + λI and f = −Yᵀ M Δx_d, for ‖W (J Δq − Δx_d)‖² + λ‖Δq‖² with Y = MJ.
+    """The objective ½ΔqᵀHΔq + fᵀΔq of ‖W (J Δq − Δx_d)‖² + λ‖Δq‖², from the tip and the handle.
 
-    Also JᵀJ into JtJ, and whether JᵀJ − σ₀²I (σ₀ = threshold) is positive definite, which
-    proves the tip Jacobian's smallest singular value is above σ₀ (a Cholesky factorisation,
-    cheaper than an eigenvalue solve). threshold ≤ 0 skips the test (returns True).
+    Δx_d and the tip's wxyz are `spring_step`'s (into dx, wxyz_world_tip). The residual is
+    weighted in the tip frame: with M = W·blockdiag(Rᵀ, Rᵀ) (weights (6,) W's diagonal, 3
+    position weights [1/m], 3 orientation weights [1/rad]) and Y = MJ (J the tip's world-frame
+    (6, nv) Jacobian), H = YᵀY + λI and f = −Yᵀ M Δx_d.
+
+    Also JᵀJ into JtJ, and returns whether JᵀJ − σ₀²I (σ₀ = threshold) is positive definite,
+    which proves the tip Jacobian's smallest singular value is above σ₀ (a Cholesky
+    factorisation, cheaper than an eigenvalue solve). threshold ≤ 0 skips the test (True).
     """
-    rows, nv = Y.shape
-    residual = np.empty(rows)
-    for i in range(rows):  # −M Δx_d
-        total = 0.0
-        for j in range(M.shape[1]):
-            total += M[i, j] * dx[j]
-        residual[i] = -total
+    spring_step(
+        p_world_tip,
+        R_world_tip,
+        p_world_target,
+        wxyz_world_target,
+        k,
+        linear_step,
+        angular_step,
+        dx,
+        wxyz_world_tip,
+    )
+    nv = J.shape[1]
+    # M's rows are w_i times a column of R, in each 3-row block: M_ij = w_i R_ji.
+    Y = np.empty((6, nv))
+    residual = np.empty(6)
+    for block in range(2):
+        offset = 3 * block
+        for i in range(3):
+            w = weights[offset + i]
+            total = 0.0
+            for j in range(3):
+                total += R_world_tip[3 * j + i] * w * dx[offset + j]
+            residual[offset + i] = -total
+            for a in range(nv):
+                total = 0.0
+                for j in range(3):
+                    total += R_world_tip[3 * j + i] * w * J[offset + j, a]
+                Y[offset + i, a] = total
     for a in range(nv):
         total = 0.0
-        for i in range(rows):
+        for i in range(6):
             total += Y[i, a] * residual[i]
         f[a] = total
         for b in range(a, nv):
             total = 0.0
-            for i in range(rows):
+            for i in range(6):
                 total += Y[i, a] * Y[i, b]
             H[a, b] = total
             H[b, a] = total
@@ -176,7 +191,7 @@ def objective(
     for a in range(nv):
         for b in range(a, nv):
             total = 0.0
-            for i in range(J.shape[0]):
+            for i in range(6):
                 total += J[i, a] * J[i, b]
             JtJ[a, b] = total
             JtJ[b, a] = total
@@ -278,10 +293,27 @@ def warm_up() -> None:
     R = np.eye(3).reshape(9)
     dx, wxyz = np.zeros(6), np.zeros(4)
     spring_step(np.zeros(3), R, np.zeros(3), np.array([1.0, 0, 0, 0]), 0.04, 2e-4, 2e-3, dx, wxyz)
-    head = np.zeros((6, 6))
-    weighted_rotation(R, np.ones(6), head)
     J = np.eye(6)
-    objective(head, J, dx, J, 1e-8, 0.04, np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6)))
+    H, f, JtJ = np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6))
+    ones, target = np.ones(6), np.array([1.0, 0, 0, 0])
+    tracking_objective(
+        np.zeros(3),
+        R,
+        np.zeros(3),
+        target,
+        0.04,
+        2e-4,
+        2e-3,
+        ones,
+        J,
+        1e-8,
+        0.04,
+        dx,
+        wxyz,
+        H,
+        f,
+        JtJ,
+    )
     limits = np.stack((np.ones(6), -np.ones(6)))
     # The box is the first columns of the row stack's bounds: a strided view, as here.
     box = np.zeros((2, 24))[:, :6]

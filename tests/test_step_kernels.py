@@ -122,31 +122,65 @@ def test_spring_step_at_the_target_is_zero() -> None:
     np.testing.assert_allclose(dx, np.zeros(6), rtol=0, atol=1e-16)
 
 
-@KERNELS
-@given(quaternions, st.lists(st.floats(0.0, 10.0), min_size=6, max_size=6))
-def test_weighted_rotation_is_w_blockdiag_rt(
-    q: tuple[float, float, float, float], weights: list[float]
-) -> None:
-    R = _matrix(q)
-    head = np.full((6, 6), np.nan)  # every element must be written
-    step_kernels.weighted_rotation(R, np.asarray(weights), head)
-    Rt = R.reshape(3, 3).T
-    expected = np.diag(weights) @ np.block([[Rt, np.zeros((3, 3))], [np.zeros((3, 3)), Rt]])
-    np.testing.assert_allclose(head, expected, rtol=0, atol=1e-15)
-
-
-@KERNELS
-@given(st.integers(0, 2**32 - 1), st.floats(0.0, 1e-2), st.floats(0.0, 0.2))
-def test_objective_is_the_normal_equations(seed: int, damping: float, threshold: float) -> None:
-    rng = np.random.default_rng(seed)
-    M = rng.normal(size=(6, 6))
-    J = rng.normal(size=(6, 6)) * rng.uniform(0.01, 1.0, size=6)  # some near-singular columns
+def _objective_reference(
+    M: np.ndarray, J: np.ndarray, dx: np.ndarray, damping: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """H = (MJ)ᵀ(MJ) + λI and f = −(MJ)ᵀ M Δx_d, in numpy."""
     Y = M @ J
-    dx = rng.normal(size=6) * 1e-3
+    return Y.T @ Y + damping * np.eye(J.shape[1]), -Y.T @ (M @ dx)
+
+
+@KERNELS
+@given(
+    quaternions,
+    quaternions,
+    st.lists(st.floats(0.0, 10.0), min_size=6, max_size=6),
+    st.integers(0, 2**32 - 1),
+    st.floats(0.0, 1e-2),
+    st.floats(0.0, 0.2),
+)
+def test_tracking_objective_is_the_weighted_normal_equations(
+    tip: tuple[float, float, float, float],
+    target: tuple[float, float, float, float],
+    weights: list[float],
+    seed: int,
+    damping: float,
+    threshold: float,
+) -> None:
+    rng = np.random.default_rng(seed)
+    J = rng.normal(size=(6, 6)) * rng.uniform(0.01, 1.0, size=6)  # some near-singular columns
+    p = np.array([0.4, -0.1, 0.2])
+    target_p = p + rng.normal(size=3) * 1e-2
+    R, wxyz = _matrix(tip), _wxyz(target)
+    dx, tip_wxyz = np.zeros(6), np.zeros(4)
     H, f, JtJ = np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6))
-    far = step_kernels.objective(M, Y, dx, J, damping, threshold, H, f, JtJ)
-    np.testing.assert_allclose(H, Y.T @ Y + damping * np.eye(6), rtol=1e-13, atol=1e-15)
-    np.testing.assert_allclose(f, -Y.T @ (M @ dx), rtol=1e-12, atol=1e-17)
+    far = step_kernels.tracking_objective(
+        p,
+        R,
+        target_p,
+        wxyz,
+        0.04,
+        2e-4,
+        2e-3,
+        np.asarray(weights),
+        J,
+        damping,
+        threshold,
+        dx,
+        tip_wxyz,
+        H,
+        f,
+        JtJ,
+    )
+    # The spring step is `spring_step`'s, and M = W·blockdiag(Rᵀ, Rᵀ).
+    expected_dx, expected_tip = _spring_reference(p, R, target_p, wxyz, 0.04, 2e-4, 2e-3)
+    np.testing.assert_allclose(dx, expected_dx, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(tip_wxyz, expected_tip, rtol=0, atol=1e-15)
+    Rt = R.reshape(3, 3).T
+    M = np.diag(weights) @ np.block([[Rt, np.zeros((3, 3))], [np.zeros((3, 3)), Rt]])
+    expected_H, expected_f = _objective_reference(M, J, expected_dx, damping)
+    np.testing.assert_allclose(H, expected_H, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(f, expected_f, rtol=1e-12, atol=1e-17)
     if threshold <= 0.0:
         assert far
         return
@@ -156,15 +190,24 @@ def test_objective_is_the_normal_equations(seed: int, damping: float, threshold:
         assert far == (sigma_min > threshold)
 
 
-def test_objective_of_a_singular_jacobian_is_not_far() -> None:
+def _far(J: np.ndarray) -> bool:
+    """tracking_objective's singularity test of J with σ₀ = 0.04, at a tip on its target."""
+    R, wxyz = np.eye(3).reshape(9), np.array([1.0, 0.0, 0.0, 0.0])
+    out = np.zeros(6), np.zeros(4), np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6))
+    p = np.zeros(3)
+    return step_kernels.tracking_objective(
+        p, R, p, wxyz, 0.04, 1.0, 1.0, np.ones(6), J, 0.0, 0.04, *out
+    )
+
+
+def test_singularity_test_of_the_objective() -> None:
     J = np.eye(6)
     J[:, 4] = 0.0  # a lost axis: σ_min = 0
-    out = np.zeros((6, 6)), np.zeros(6), np.zeros((6, 6))
-    assert not step_kernels.objective(np.eye(6), J, np.zeros(6), J, 0.0, 0.04, *out)
+    assert not _far(J)
     J[:, 4] = [0, 0, 0, 0, 0.05, 0]  # σ_min = 0.05 > 0.04
-    assert step_kernels.objective(np.eye(6), J, np.zeros(6), J, 0.0, 0.04, *out)
+    assert _far(J)
     J[:, 4] = np.nan  # a NaN never passes for positive definite
-    assert not step_kernels.objective(np.eye(6), J, np.zeros(6), J, 0.0, 0.04, *out)
+    assert not _far(J)
 
 
 def _box_reference(
@@ -222,8 +265,7 @@ def test_warm_up_compiles_every_kernel() -> None:
     step_kernels.warm_up()
     for kernel in (
         step_kernels.spring_step,
-        step_kernels.weighted_rotation,
-        step_kernels.objective,
+        step_kernels.tracking_objective,
         step_kernels.joint_box,
         step_kernels.row_report,
     ):
