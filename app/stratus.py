@@ -20,9 +20,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from .errors import ExerciseError
-from .rotations import rotation_angle
 
 
 @dataclass(slots=True)
@@ -56,8 +56,72 @@ def untracked_coherence(
     return math.exp(-0.5 * sigma_phi * sigma_phi)
 
 
+#: Poses a meter keeps before folding them into its statistics (also folded at every read).
+_SAMPLES = 512
+
+
+@njit(cache=True)
+def _fold(
+    times: np.ndarray,
+    projections: np.ndarray,
+    rotations: np.ndarray,
+    R_ideal: np.ndarray,
+    line_in_axial: float,
+    line_in_elevation: float,
+    start: float,
+    state: np.ndarray,
+    last: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """Fold poses into the running statistics, in place, pose by pose (`_Running.add`'s order).
+
+    times (N,) [s]; projections (N, 3) [m]: each pose's offset on the line, the beam and the
+    elevation axis; rotations (N, 3, 3); state (3, 4): per statistic (axial, elevational,
+    rotation) n, mean, m2, peak; last (3,): the latest pose's three errors. The trace is numpy's
+    sum of the 3×3 elementwise product (eight partial sums, then the ninth term), so the angles
+    are `rotation_angle`'s to the bit.
+    """
+    for k in range(times.shape[0]):
+        along = projections[k, 0]
+        values = (
+            projections[k, 1] - along * line_in_axial,
+            projections[k, 2] - along * line_in_elevation,
+            0.0,
+        )
+        R = rotations[k]
+        p0 = R_ideal[0, 0] * R[0, 0]
+        p1 = R_ideal[0, 1] * R[0, 1]
+        p2 = R_ideal[0, 2] * R[0, 2]
+        p3 = R_ideal[1, 0] * R[1, 0]
+        p4 = R_ideal[1, 1] * R[1, 1]
+        p5 = R_ideal[1, 2] * R[1, 2]
+        p6 = R_ideal[2, 0] * R[2, 0]
+        p7 = R_ideal[2, 1] * R[2, 1]
+        p8 = R_ideal[2, 2] * R[2, 2]
+        trace = ((p0 + p1) + (p2 + p3)) + ((p4 + p5) + (p6 + p7))
+        trace += p8
+        cos = (trace - 1.0) / 2.0
+        rotation = math.acos(min(1.0, max(-1.0, cos)))
+        values = (values[0], values[1], rotation)
+        for i in range(3):
+            last[i] = values[i]
+        if times[k] < start:
+            continue
+        for i in range(3):
+            x = values[i]
+            n = state[i, 0] + 1.0
+            state[i, 0] = n
+            delta = x - state[i, 1]
+            state[i, 1] += delta / n
+            state[i, 2] += delta * (x - state[i, 1])
+            state[i, 3] = max(state[i, 3], abs(x))
+
+
 class StratusMeter:
     """Accumulates sweep-quality statistics pose by pose (cheap enough for every control step).
+
+    `update` only stores the pose (a copy of t, p and R); the statistics are folded in lazily,
+    a block of poses at a time (`_fold`, compiled), when the store is full or anything is read
+    (`result`, `last`, `axial`, `elevational`, `rotation`), so every read is current.
 
     Args:
         point: A point of the ideal lateral line [m], world frame.
@@ -81,7 +145,7 @@ class StratusMeter:
         self.point = np.asarray(point, dtype=float)
         d = np.asarray(direction, dtype=float)
         self.direction = d / np.linalg.norm(d)
-        self.R_ideal = np.asarray(R_world_ideal, dtype=float)
+        self.R_ideal = np.ascontiguousarray(R_world_ideal, dtype=float)
         axial_axis = self.R_ideal[:, 2]
         elevation_axis = self.R_ideal[:, 1]
         # One product gives the offset along the line, the beam and the elevation axis; the
@@ -89,50 +153,120 @@ class StratusMeter:
         self._axes = np.vstack((self.direction, axial_axis, elevation_axis))
         self._line_in_axial = float(self.direction @ axial_axis)
         self._line_in_elevation = float(self.direction @ elevation_axis)
-        # Buffers of `update`, made once: the offset from the line's point [m], its projection
-        # on the three axes [m], and the elementwise product of R_ideal and R (`rotation_angle`).
-        self._offset = np.zeros(3)
-        self._projection = np.zeros(3)
-        self._products = np.zeros((3, 3))
         self.frequency = frequency
         self.sound_speed = sound_speed
         self.start = start
-        self.axial = _Running()
-        self.elevational = _Running()
-        self.rotation = _Running()
-        self.last: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._axial = _Running()
+        self._elevational = _Running()
+        self._rotation = _Running()
+        self._last: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        # The poses not folded in yet: times [s], tip positions [m], rotations.
+        self._times = np.empty(_SAMPLES)
+        self._positions = np.empty((_SAMPLES, 3))
+        self._rotations = np.empty((_SAMPLES, 3, 3))
+        self._pending = 0
+        self._state = np.zeros((3, 4))
+        self._last_array = np.zeros(3)
+        # Compiled (or loaded from numba's cache) now, not in a control cycle.
+        _fold(
+            self._times[:0],
+            self._positions[:0],
+            self._rotations[:0],
+            self.R_ideal,
+            0.0,
+            0.0,
+            0.0,
+            self._state,
+            self._last_array,
+        )
 
     def update(self, t: float, p_world_probe: np.ndarray, R_world_probe: np.ndarray) -> None:
         """Add the pose at time t [s] (position [m], rotation matrix)."""
-        np.subtract(p_world_probe, self.point, out=self._offset)
-        np.matmul(self._axes, self._offset, out=self._projection)
-        along, axial_raw, elevation_raw = self._projection.tolist()
-        axial = axial_raw - along * self._line_in_axial
-        elevational = elevation_raw - along * self._line_in_elevation
-        rotation = rotation_angle(self.R_ideal, R_world_probe, products=self._products)
-        self.last = (axial, elevational, rotation)
-        if t < self.start:
+        i = self._pending
+        self._times[i] = t
+        self._positions[i] = p_world_probe
+        self._rotations[i] = R_world_probe
+        self._pending = i + 1
+        if i + 1 == _SAMPLES:
+            self._fold_pending()
+
+    def _fold_pending(self) -> None:
+        """Fold the stored poses into the statistics (nothing when none are pending)."""
+        n = self._pending
+        if n == 0:
             return
-        self.axial.add(axial)
-        self.elevational.add(elevational)
-        self.rotation.add(rotation)
+        self._pending = 0
+        offsets = self._positions[:n] - self.point
+        # A stack of (3, 3) @ (3, 1) products: the same BLAS call, hence the same bits, as
+        # `_axes @ offset` pose by pose (one (N, 3) @ (3, 3) product rounds differently).
+        projections = np.matmul(self._axes[None], offsets[:, :, None])[:, :, 0]
+        runnings = (self._axial, self._elevational, self._rotation)
+        state = self._state
+        for i, running in enumerate(runnings):
+            state[i] = (running.n, running.mean, running.m2, running.peak)
+        _fold(
+            self._times[:n],
+            projections,
+            self._rotations[:n],
+            self.R_ideal,
+            self._line_in_axial,
+            self._line_in_elevation,
+            float(self.start),
+            state,
+            self._last_array,
+        )
+        for running, (count, mean, m2, peak) in zip(runnings, state.tolist(), strict=True):
+            running.n, running.mean, running.m2, running.peak = int(count), mean, m2, peak
+        axial, elevational, rotation = self._last_array.tolist()
+        self._last = (axial, elevational, rotation)
+
+    @property
+    def last(self) -> tuple[float, float, float]:
+        """The latest pose's axial [m], elevational [m] and rotation [rad] errors."""
+        self._fold_pending()
+        return self._last
+
+    @last.setter
+    def last(self, value: tuple[float, float, float]) -> None:
+        self._fold_pending()
+        self._last = value
+
+    @property
+    def axial(self) -> _Running:
+        """Running statistics of the axial error [m] (current: pending poses folded in)."""
+        self._fold_pending()
+        return self._axial
+
+    @property
+    def elevational(self) -> _Running:
+        """Running statistics of the elevational error [m] (current)."""
+        self._fold_pending()
+        return self._elevational
+
+    @property
+    def rotation(self) -> _Running:
+        """Running statistics of the rotation error [rad] (current)."""
+        self._fold_pending()
+        return self._rotation
 
     def result(self) -> dict[str, Any]:
         """Statistics so far: errors in m and rad, the wavelength and the untracked coherence."""
+        self._fold_pending()
+        axial, elevational, rotation = self._axial, self._elevational, self._rotation
         wavelength = self.sound_speed / self.frequency
         return {
-            "poses": self.axial.n,
+            "poses": axial.n,
             "wavelength_m": wavelength,
-            "axial_m": {"mean": self.axial.mean, "std": self.axial.std, "max_abs": self.axial.peak},
+            "axial_m": {"mean": axial.mean, "std": axial.std, "max_abs": axial.peak},
             "elevational_m": {
-                "mean": self.elevational.mean,
-                "std": self.elevational.std,
-                "max_abs": self.elevational.peak,
+                "mean": elevational.mean,
+                "std": elevational.std,
+                "max_abs": elevational.peak,
             },
-            "rotation_rad": {"mean": self.rotation.mean, "max": self.rotation.peak},
-            "phase_std_rad": 4.0 * math.pi * self.axial.std / wavelength,
+            "rotation_rad": {"mean": rotation.mean, "max": rotation.peak},
+            "phase_std_rad": 4.0 * math.pi * axial.std / wavelength,
             "untracked_coherence": untracked_coherence(
-                self.axial.std, frequency=self.frequency, sound_speed=self.sound_speed
+                axial.std, frequency=self.frequency, sound_speed=self.sound_speed
             ),
         }
 
