@@ -205,6 +205,14 @@ def _check_time(t: float) -> float:
     return float(t)
 
 
+def _check_times(times: Sequence[float]) -> np.ndarray:
+    """Validate query times (s since start) as `_check_time` does; return them as an array."""
+    t = np.array(times, dtype=float)
+    if all(type(time) is float for time in times) and bool(np.all(t >= 0.0) & np.all(t < math.inf)):
+        return t  # the session's blocks: one test over the array
+    return np.array([_check_time(time) for time in times], dtype=float)
+
+
 # --------------------------------------------------------------------------------------------
 # Public value types
 # --------------------------------------------------------------------------------------------
@@ -324,6 +332,18 @@ class Push:
         if u > 1.0 - ramp:
             return 0.5 * (1.0 - math.cos(math.pi * (1.0 - u) / ramp))
         return 1.0
+
+    def weights(self, t: np.ndarray) -> np.ndarray:
+        """`weight` at each of the times ``t`` (N,) [s], the same operations elementwise."""
+        u = (t - self.start) / self.duration
+        ramp = PUSH_RAMP_FRACTION
+        weights = np.ones_like(u)
+        rising = u < ramp
+        weights[rising] = 0.5 * (1.0 - np.cos(math.pi * u[rising] / ramp))
+        falling = (u > 1.0 - ramp) & ~rising
+        weights[falling] = 0.5 * (1.0 - np.cos(math.pi * (1.0 - u[falling]) / ramp))
+        weights[(u <= 0.0) | (u >= 1.0)] = 0.0
+        return weights
 
 
 class Tremor:
@@ -464,6 +484,10 @@ def _seed(value: object) -> int:
 class Operator(abc.ABC):
     """A scripted hand: handle pose as a pure function of time."""
 
+    #: Whether `poses` over many times costs less than `handle_pose` time by time (a session
+    #: then asks for its poses a block of cycles ahead).
+    poses_in_blocks = False
+
     @abc.abstractmethod
     def handle_pose(self, t: float) -> HandlePose:
         """Handle pose at time ``t``.
@@ -483,9 +507,25 @@ class Operator(abc.ABC):
     def duration(self) -> float:
         """Time the script needs to finish, s."""
 
+    def poses(self, times: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """Handle poses at many times [s]: (N, 3) positions [m] and (N, 4) wxyz, world frame.
+
+        Row k is ``handle_pose(times[k])`` to the bit. This default asks `handle_pose` time by
+        time; operators whose pose is cheaper over an array of times override it.
+        """
+        positions = np.empty((len(times), 3))
+        wxyz = np.empty((len(times), 4))
+        for k, t in enumerate(times):
+            pose = self.handle_pose(t)
+            positions[k] = pose.position
+            wxyz[k] = pose.wxyz
+        return positions, wxyz
+
 
 class _Perturbed(Operator):
     """Shared tremor + push machinery on top of a nominal pose."""
+
+    poses_in_blocks = True
 
     def __init__(
         self,
@@ -539,6 +579,40 @@ class _Perturbed(Operator):
     def perturbation(self, t: float) -> np.ndarray:
         """Tremor plus push displacement at ``t`` (s), (3,) m, world frame."""
         return np.array(self._displacement(_check_time(t)))
+
+    def _nominals(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nominal (N, 3) positions [m] and (N, 4) wxyz at checked times (N,) [s], new arrays.
+
+        Row k is ``_nominal(times[k])`` to the bit; this default asks it time by time.
+        """
+        positions = np.empty((len(times), 3))
+        wxyz = np.empty((len(times), 4))
+        for k, t in enumerate(times.tolist()):
+            positions[k], wxyz[k] = self._nominal(t)
+        return positions, wxyz
+
+    def poses(self, times: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+        """Handle poses at many times [s], one array operation per term over all of them.
+
+        Row k is ``handle_pose(times[k])`` to the bit: the same IEEE operations per element
+        (numpy's sin and cos are the math module's here; `tests/test_operators.py` checks).
+        """
+        t = _check_times(times)
+        positions, wxyz = self._nominals(t)
+        tremor = self.tremor
+        if tremor.amplitude != 0.0:
+            # As `Tremor.at`: Σ_k sin(ω_k t + φ_k) per axis, then the axis's amplitude.
+            angles = t[:, None, None] * tremor._omega + tremor.phases
+            displacement = np.sin(angles).sum(axis=-1) * tremor.component_amplitudes
+        else:
+            displacement = np.zeros((len(t), 3))
+        for push in self.pushes:
+            weights = push.weights(t)
+            moved = weights != 0.0  # only there: `_displacement` skips a zero weight
+            if np.any(moved):
+                displacement[moved] += weights[moved, None] * push.offset
+        positions += displacement  # nominal + (tremor + pushes), `handle_pose`'s order
+        return positions, wxyz
 
     def handle_pose(self, t: float) -> HandlePose:
         """Nominal pose plus tremor and pushes (translation only) at ``t`` (s).
@@ -609,6 +683,14 @@ class StaticOperator(_Perturbed):
     def _nominal(self, t: float) -> tuple[tuple[float, float, float], np.ndarray]:
         """The held pose (for any valid ``t``, s), a fresh quaternion."""
         return self._held_xyz, self._held_wxyz.copy()
+
+    def _nominals(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The held pose at every time, (N, 3) [m] and (N, 4) wxyz, new arrays."""
+        positions = np.empty((len(times), 3))
+        positions[:] = self._held_xyz
+        wxyz = np.empty((len(times), 4))
+        wxyz[:] = self._held_wxyz
+        return positions, wxyz
 
 
 @dataclass(frozen=True)
@@ -771,6 +853,38 @@ class WaypointOperator(_Perturbed):
         else:  # a pure translation: q0 ⊗ exp(0) is q0
             wxyz = segment.q0.copy()
         return position, wxyz
+
+    def _nominals(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """`_nominal` at each checked time (N,) [s], segment by segment over the arrays.
+
+        The same operations elementwise; a turning segment's quaternions (MuJoCo's, one call
+        per pose) are made time by time.
+        """
+        positions = np.empty((len(times), 3))
+        wxyz = np.empty((len(times), 4))
+        index = np.searchsorted(np.array(self._starts), times, side="right") - 1
+        before = index < 0
+        positions[before] = self._start.position
+        wxyz[before] = self._start.wxyz
+        for i in np.unique(index[~before]).tolist():
+            segment = self._segments[i]
+            here = np.flatnonzero(index == i)
+            elapsed = times[here] - segment.t_start
+            done = elapsed >= segment.length
+            positions[here[done]] = segment.p1
+            wxyz[here[done]] = segment.q1
+            moving = here[~done]
+            if len(moving) == 0:
+                continue
+            s = elapsed[~done] / segment.length
+            r = 1.0 - s  # (1 − s)·p0 + s·p1, per coordinate
+            positions[moving] = r[:, None] * segment.p0 + s[:, None] * segment.p1
+            if segment.rotates:
+                for k, s_k in zip(moving.tolist(), s.tolist(), strict=True):
+                    wxyz[k] = quat_mul(segment.q0, quat_from_rotvec(s_k * segment.rotvec))
+            else:  # a pure translation: q0 ⊗ exp(0) is q0
+                wxyz[moving] = segment.q0
+        return positions, wxyz
 
 
 # --------------------------------------------------------------------------------------------

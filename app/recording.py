@@ -17,6 +17,7 @@ import secrets
 import shutil
 import sys
 from collections import deque
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -112,7 +113,8 @@ class Recorder:
         while self._blocks and self._stored - len(self._blocks[0]) >= self.max_rows:
             self._stored -= len(self._blocks.popleft())
 
-    def append(self, row: tuple[float, ...]) -> None:
+    def append(self, row: Sequence[float] | np.ndarray) -> None:
+        """Store one row (copied: the caller may reuse its buffer), the columns in order."""
         if self._fill == len(self._block):
             self._finish_block()
             self._block = self._new_block(min(_BLOCK_ROWS, self.max_rows))

@@ -37,6 +37,10 @@ from .rotations import rotate_world, rotation_angle
 from .simulation import Simulation
 from .stratus import StratusMeter, meter_from_spec
 
+#: Control cycles of the scripted hand computed at once (1 s at 500 Hz): one array
+#: operation per term for all of them instead of Python arithmetic per cycle.
+OPERATOR_BLOCK = 500
+
 
 @dataclass(frozen=True)
 class SessionState:
@@ -115,8 +119,22 @@ class Session:
         self._handle = HandlePose(position=p_start.copy(), wxyz=self.start_wxyz.copy())
         self._velocity: tuple[np.ndarray, np.ndarray] | None = None
         self._t_operator = 0.0
+        # The scripted hand's poses for a block of cycles ahead (`_advance_handle`): the
+        # operator they are of, the times they are at [s] and the poses, and the next one's.
+        self._block_operator: Operator | None = None
+        self._block_times: list[float] = []
+        self._block_poses: list[HandlePose] = []
+        self._block_index = 0
         self._fixture_names = [f.name for f in fixtures]
         self.recorder = Recorder(self._fixture_names, max_rows=max_trace_rows)
+        # The cycle's trace row, written in place (`Recorder` columns) and copied in by
+        # `Recorder.append`; views of its q, tip position and tip wxyz columns.
+        nq = model.nq
+        self._row = np.zeros(len(self.recorder.columns))
+        self._row_q = self._row[1 : 1 + nq]
+        self._row_p = self._row[1 + nq : 4 + nq]
+        self._row_wxyz = self._row[4 + nq : 8 + nq]
+        self._force_column = 8 + nq
         self._wall_time = 0.0
         self._last: StepResult | None = None
         self._last_time = 0.0
@@ -227,9 +245,17 @@ class Session:
         return self.controller.frame_pose(TIP_SITE)
 
     def _advance_handle(self, dt: float) -> None:
-        if self.operator is not None:
-            self._handle = self.operator.handle_pose(self._t_operator)
-            self._t_operator += dt
+        operator = self.operator
+        if operator is not None:
+            i = self._block_index
+            t = self._t_operator
+            times = self._block_times
+            if operator is not self._block_operator or i >= len(times) or times[i] != t:
+                self._next_block(operator, t, dt)
+                i = 0
+            self._handle = self._block_poses[i]
+            self._block_index = i + 1
+            self._t_operator = t + dt
         elif self._velocity is not None:
             v, w = self._velocity  # world frame: q ← exp(w·dt) ⊗ q
             self._handle = HandlePose(
@@ -237,10 +263,32 @@ class Session:
                 wxyz=rotate_world(self._handle.wxyz, w * dt),
             )
 
+    def _next_block(self, operator: Operator, t: float, dt: float) -> None:
+        """The operator's poses for the next `OPERATOR_BLOCK` cycles from t [s], dt [s] apart
+        (one cycle's for an operator without `poses_in_blocks`).
+
+        The times are summed as `_advance_handle` sums them (t += dt), so each pose is the one
+        `operator.handle_pose` gives at that cycle's time, to the bit. Each pose holds row views
+        of new arrays: a handle handed out before keeps its numbers.
+        """
+        if not operator.poses_in_blocks:  # no cheaper over many times: one at a time
+            self._block_poses = [operator.handle_pose(t)]
+            self._block_operator, self._block_times, self._block_index = operator, [t], 0
+            return
+        times = []
+        for _ in range(OPERATOR_BLOCK):
+            times.append(t)
+            t += dt
+        positions, wxyz = operator.poses(times)
+        trusted = HandlePose._trusted
+        self._block_poses = [trusted(p, q) for p, q in zip(positions, wxyz, strict=True)]
+        self._block_operator, self._block_times, self._block_index = operator, times, 0
+
     def step(self) -> StepResult:
         """One control cycle: handle → QP → joint servos → physics, recorded."""
         t_start = time.perf_counter()
         sim, controller, predictor = self.sim, self.controller, self.predictor
+        realism = self.realism
         dt = sim.control_dt
         self._advance_handle(dt)
         t = sim.time
@@ -248,45 +296,44 @@ class Session:
         force = sim.probe_contact_force()
         if self.force_regulator is not None:
             self.force_regulator.update(force, dt)
-        q_measured = self.realism.measure(q)
+        q_measured = realism.measure(q) if realism.encoder_noise != 0.0 else q
         # Without latency nothing is in flight: the prediction is the measurement, and the
         # controller's one-configuration path is the cheaper one.
-        predicting = controller.params.prediction and predictor.latency_cycles > 0
+        latency = predictor.latency_cycles > 0
         handle = self._handle
         result = controller.step(
             q_measured,
             handle.position,
             handle.wxyz,
-            predictor.predict(q_measured) if predicting else None,
+            predictor.predict(q_measured) if latency and controller.params.prediction else None,
             self._dq_sent,
         )
         dq = result.dq
-        predictor.sent(dq)
+        if latency:  # nothing to keep in flight otherwise (`CommandPredictor.sent`)
+            predictor.sent(dq)
         self._dq_sent = dq
         p, R = controller.frame_pose(TIP_SITE)
-        wxyz = controller.tip_wxyz  # computed by the step already
         if self.stratus is not None:
             self.stratus.update(t, p, R)
         self._last_time, self._last_force = t, force
-        sim.step(self.realism.delay(dq))
-        # The row in one tuple (`Recorder` columns), the fixtures' pairs in fixture order.
+        sim.step(realism.delay(dq) if realism.latency_cycles != 0 else dq)
+        # The row in place (`Recorder` columns), the fixtures' pairs in fixture order.
+        row = self._row
+        row[0] = t
+        self._row_q[:] = q
+        self._row_p[:] = p
+        self._row_wxyz[:] = controller.tip_wxyz  # computed by the step already
+        j = self._force_column
+        row[j] = force
         errors, violations = result.errors, result.violations
-        fixture_values: list[float] = []
         for name in self._fixture_names:
-            fixture_values += (errors.get(name, 0.0), violations.get(name, 0.0))
-        self.recorder.append(
-            (
-                t,
-                *q.tolist(),
-                *p.tolist(),
-                *wxyz.tolist(),
-                force,
-                *fixture_values,
-                STATUS_CODES[result.status],
-                result.solve_time,
-                time.perf_counter() - t_start,
-            )
-        )
+            row[j + 1] = errors.get(name, 0.0)
+            row[j + 2] = violations.get(name, 0.0)
+            j += 2
+        row[j + 1] = STATUS_CODES[result.status]
+        row[j + 2] = result.solve_time
+        row[j + 3] = time.perf_counter() - t_start
+        self.recorder.append(row)
         self._last = result
         self._wall_time += time.perf_counter() - t_start
         return result

@@ -1,0 +1,234 @@
+"""The loop's block and lazy pieces give the per-cycle numbers to the bit.
+
+The scripted hand's poses are computed a block of cycles ahead (`Operator.poses`, handed out by
+`Session._advance_handle`); the STRATUS meter stores poses and folds them into its statistics
+when read (`StratusMeter._fold_pending`); the trace row is written into a reused buffer. Each is
+compared here with the per-cycle form it replaces, byte for byte (so also the sign of a zero).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from app.operators import (
+    HandlePose,
+    Operator,
+    Push,
+    StaticOperator,
+    WaypointOperator,
+    freehand_operator,
+)
+from app.session import OPERATOR_BLOCK, Session
+from app.stratus import StratusMeter, _fold, _Running
+
+
+def _times(n: int, dt: float = 0.002) -> list[float]:
+    """The session's time grid: t summed cycle by cycle from 0."""
+    times, t = [], 0.0
+    for _ in range(n):
+        times.append(t)
+        t += dt
+    return times
+
+
+def _operators() -> dict[str, Operator]:
+    operators: dict[str, Operator] = {}
+    for name in ("stratus_line", "stratus_force", "rcm_pivot", "curve_follow"):
+        operator = Session.load(name).operator
+        assert operator is not None
+        operators[name] = operator
+    session = Session.load("stratus_line")
+    operators["freehand"] = freehand_operator(
+        session.exercise.operator,
+        start_position=session.handle.position,
+        start_wxyz=session.start_wxyz,
+        seed=3,
+    )
+    push = Push(start=0.1, duration=0.4, offset=np.array([0.0, 0.004, -0.002]))
+    for tremor in (0.0, 1e-4):
+        operators[f"static_{tremor}"] = StaticOperator(
+            position=session.handle.position,
+            wxyz=session.start_wxyz,
+            duration=1.0,
+            tremor_amplitude=tremor,
+            pushes=[push],
+            seed=5,
+        )
+    return operators
+
+
+@pytest.mark.parametrize("name", sorted(_operators()))
+def test_poses_over_a_whole_script_are_handle_pose_to_the_bit(name: str) -> None:
+    operator = _operators()[name]
+    times = _times(int(operator.duration / 0.002) + 300)  # past the end: the hold
+    positions, wxyz = operator.poses(times)
+    assert positions.shape == (len(times), 3) and wxyz.shape == (len(times), 4)
+    for k, t in enumerate(times):
+        pose = operator.handle_pose(t)
+        assert positions[k].tobytes() == pose.position.tobytes(), (name, t)
+        assert wxyz[k].tobytes() == pose.wxyz.tobytes(), (name, t)
+
+
+def test_the_scripts_with_pushes_and_turns_are_in_the_cases() -> None:
+    """The cases above hold what the block path does differently: pushes, turns, tremor."""
+    operators = _operators()
+    line = operators["stratus_line"]
+    assert isinstance(line, WaypointOperator) and line.pushes and line.tremor.amplitude > 0
+    pivot = operators["rcm_pivot"]
+    assert isinstance(pivot, WaypointOperator)
+    assert any(segment.rotates for segment in pivot._segments)
+    assert operators["static_0.0"].poses_in_blocks and not operators["freehand"].poses_in_blocks
+
+
+def test_poses_reject_a_bad_time_as_handle_pose_does() -> None:
+    operator = _operators()["stratus_line"]
+    for bad in (-0.002, math.nan, math.inf):
+        with pytest.raises(Exception) as caught:
+            operator.handle_pose(bad)
+        with pytest.raises(caught.type):
+            operator.poses([0.0, bad])
+
+
+def test_the_session_hands_out_each_cycles_pose_across_blocks() -> None:
+    session = Session.load("stratus_line")
+    operator = session.operator
+    assert operator is not None
+    handles: list[HandlePose] = []
+    times: list[float] = []
+    for _ in range(OPERATOR_BLOCK + 20):  # into the second block
+        times.append(session._t_operator)
+        session.step()
+        handles.append(session.handle)
+    assert times == _times(len(times), session.sim.control_dt)
+    for t, handle in zip(times, handles, strict=True):  # earlier handles kept their numbers
+        pose = operator.handle_pose(t)
+        assert handle.position.tobytes() == pose.position.tobytes()
+        assert handle.wxyz.tobytes() == pose.wxyz.tobytes()
+
+
+def test_a_new_operator_takes_over_at_once() -> None:
+    session = Session.load("stratus_line")
+    session.run(0.1)
+    other = StaticOperator(
+        position=session.handle.position + 0.001, wxyz=session.start_wxyz, duration=1.0
+    )
+    session.operator = other
+    t = session._t_operator
+    session.step()
+    assert session.handle.position.tobytes() == other.handle_pose(t).position.tobytes()
+    session.set_handle(session.handle.position, session.handle.wxyz)  # and none at all
+    held = session.handle.position.copy()
+    session.step()
+    np.testing.assert_array_equal(session.handle.position, held)
+
+
+# ----- the STRATUS meter ------------------------------------------------------------------
+
+
+class EagerMeter:
+    """`StratusMeter` as it was: the statistics updated at every pose."""
+
+    def __init__(self, meter: StratusMeter) -> None:
+        self.meter = meter
+        self.axial, self.elevational, self.rotation = _Running(), _Running(), _Running()
+        self.last = (0.0, 0.0, 0.0)
+
+    def update(self, t: float, p: np.ndarray, R: np.ndarray) -> None:
+        m = self.meter
+        along, axial_raw, elevation_raw = (m._axes @ (p - m.point)).tolist()
+        axial = axial_raw - along * m._line_in_axial
+        elevational = elevation_raw - along * m._line_in_elevation
+        rotation = math.acos(min(1.0, max(-1.0, (float((m.R_ideal * R).sum()) - 1.0) / 2.0)))
+        self.last = (axial, elevational, rotation)
+        if t < m.start:
+            return
+        self.axial.add(axial)
+        self.elevational.add(elevational)
+        self.rotation.add(rotation)
+
+
+def _statistics(meter: StratusMeter | EagerMeter) -> list[float]:
+    numbers: list[float] = [*meter.last]
+    for running in (meter.axial, meter.elevational, meter.rotation):
+        numbers += (running.n, running.mean, running.m2, running.peak, running.std)
+    return numbers
+
+
+def _poses(n: int, seed: int) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    rotations = Rotation.from_rotvec(rng.normal(0.0, 0.05, (n, 3))).as_matrix()
+    return [
+        (0.002 * k, np.array([-0.45, -0.11, 0.08]) + rng.normal(0.0, 0.01, 3), rotations[k])
+        for k in range(n)
+    ]
+
+
+@pytest.mark.parametrize("read_every", [1, 7, 25, 511, 512, 513, 0])
+def test_the_meter_read_often_or_rarely_gives_the_per_pose_numbers(read_every: int) -> None:
+    R_ideal = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    meter = StratusMeter(
+        point=np.array([-0.45, -0.11, 0.08]),
+        direction=np.array([1.0, 0.2, 0.0]),
+        R_world_ideal=R_ideal,
+        start=0.3,
+    )
+    eager = EagerMeter(meter)
+    for k, (t, p, R) in enumerate(_poses(1300, seed=read_every)):
+        meter.update(t, p, R)
+        eager.update(t, p, R)
+        if read_every and k % read_every == 0:
+            assert _statistics(meter) == _statistics(eager)
+    assert _statistics(meter) == _statistics(eager)
+    assert meter.result()["poses"] == eager.axial.n
+
+
+def test_the_session_meter_is_current_whenever_read() -> None:
+    """What the live server reads (`last`, `result()`) includes the cycle just stepped."""
+    fast, slow = Session.load("stratus_line"), Session.load("stratus_line")
+    assert fast.stratus is not None and slow.stratus is not None
+    eager = EagerMeter(slow.stratus)
+    for k in range(700):
+        fast.step()
+        p, R = fast.controller.frame_pose("probe_tip")
+        eager.update(fast._last_time, p, R)
+        if k % 25 == 0 or k > 690:
+            assert fast.stratus.last == eager.last
+            assert _statistics(fast.stratus) == _statistics(eager)
+
+
+def test_the_fold_kernel_is_compiled_before_the_loop() -> None:
+    session = Session.load("stratus_line")
+    before = len(_fold.signatures)
+    assert before >= 1
+    session.run(1.2)  # folds on a full store
+    assert session.stratus is not None and session.stratus.result()["poses"] > 0
+    assert len(_fold.signatures) == before
+
+
+# ----- the trace row ----------------------------------------------------------------------
+
+
+def test_the_reused_row_buffer_never_aliases_the_stored_rows() -> None:
+    session = Session.load("stratus_line", seed=1)
+    session.run(0.2)
+    views = session.recorder.views()
+    kept = np.concatenate(views).copy()
+    session.run(0.2)  # the buffer is rewritten every cycle
+    np.testing.assert_array_equal(np.concatenate(views), kept)
+    data = session.recorder.array()
+    np.testing.assert_array_equal(data[: len(kept)], kept)
+    columns = session.recorder.columns
+    state = session.state_view()
+    last = data[-1]
+    assert last[columns.index("t")] == state.time
+    np.testing.assert_array_equal(last[1:7], state.q)
+    np.testing.assert_array_equal(last[7:10], state.tip_position)
+    assert last[columns.index("force_n")] == state.contact_force
+    for name in session._fixture_names:
+        assert last[columns.index(f"{name}_error")] == state.errors.get(name, 0.0)
+        assert last[columns.index(f"{name}_violation")] == state.violations.get(name, 0.0)
