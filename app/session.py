@@ -116,14 +116,18 @@ class Session:
             )
         except (ExerciseError, InvalidPoseError, UnknownNameError) as exc:
             raise ExerciseError(f"{exercise.source}: {exc}") from None
-        self._handle = HandlePose(position=p_start.copy(), wxyz=self.start_wxyz.copy())
+        self._handle_pose: HandlePose | None = HandlePose(
+            position=p_start.copy(), wxyz=self.start_wxyz.copy()
+        )
         self._velocity: tuple[np.ndarray, np.ndarray] | None = None
         self._t_operator = 0.0
         # The scripted hand's poses for a block of cycles ahead (`_advance_handle`): the
-        # operator they are of, the times they are at [s] and the poses, and the next one's.
+        # operator they are of, the times they are at [s], the positions' and wxyz' row
+        # views, and the next cycle's index.
         self._block_operator: Operator | None = None
         self._block_times: list[float] = []
-        self._block_poses: list[HandlePose] = []
+        self._block_positions: list[np.ndarray] = []
+        self._block_wxyz: list[np.ndarray] = []
         self._block_index = 0
         self._fixture_names = [f.name for f in fixtures]
         self.recorder = Recorder(self._fixture_names, max_rows=max_trace_rows)
@@ -239,12 +243,27 @@ class Session:
     def handle(self) -> HandlePose:
         return self._handle
 
+    @property
+    def _handle(self) -> HandlePose:
+        """The handle's pose; a scripted one is made from its block's rows when first read."""
+        pose = self._handle_pose
+        if pose is None:
+            i = self._block_index - 1
+            pose = HandlePose._trusted(self._block_positions[i], self._block_wxyz[i])
+            self._handle_pose = pose
+        return pose
+
+    @_handle.setter
+    def _handle(self, pose: HandlePose) -> None:
+        self._handle_pose = pose
+
     # ----- stepping -----------------------------------------------------------------------
 
     def _tip_pose(self) -> tuple[np.ndarray, np.ndarray]:
         return self.controller.frame_pose(TIP_SITE)
 
-    def _advance_handle(self, dt: float) -> None:
+    def _advance_handle(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """Move the handle on by one cycle of dt [s]; its new (position [m], wxyz)."""
         operator = self.operator
         if operator is not None:
             i = self._block_index
@@ -253,26 +272,30 @@ class Session:
             if operator is not self._block_operator or i >= len(times) or times[i] != t:
                 self._next_block(operator, t, dt)
                 i = 0
-            self._handle = self._block_poses[i]
+            self._handle_pose = None  # a HandlePose only if someone reads it (`_handle`)
             self._block_index = i + 1
             self._t_operator = t + dt
-        elif self._velocity is not None:
+            return self._block_positions[i], self._block_wxyz[i]
+        if self._velocity is not None:
             v, w = self._velocity  # world frame: q ← exp(w·dt) ⊗ q
             self._handle = HandlePose(
                 position=self._handle.position + v * dt,
                 wxyz=rotate_world(self._handle.wxyz, w * dt),
             )
+        handle = self._handle
+        return handle.position, handle.wxyz
 
     def _next_block(self, operator: Operator, t: float, dt: float) -> None:
         """The operator's poses for the next `OPERATOR_BLOCK` cycles from t [s], dt [s] apart
         (one cycle's for an operator without `poses_in_blocks`).
 
         The times are summed as `_advance_handle` sums them (t += dt), so each pose is the one
-        `operator.handle_pose` gives at that cycle's time, to the bit. Each pose holds row views
-        of new arrays: a handle handed out before keeps its numbers.
+        `operator.handle_pose` gives at that cycle's time, to the bit. The rows are views of new
+        arrays each block: a handle handed out before keeps its numbers.
         """
         if not operator.poses_in_blocks:  # no cheaper over many times: one at a time
-            self._block_poses = [operator.handle_pose(t)]
+            pose = operator.handle_pose(t)
+            self._block_positions, self._block_wxyz = [pose.position], [pose.wxyz]
             self._block_operator, self._block_times, self._block_index = operator, [t], 0
             return
         times = []
@@ -280,8 +303,7 @@ class Session:
             times.append(t)
             t += dt
         positions, wxyz = operator.poses(times)
-        trusted = HandlePose._trusted
-        self._block_poses = [trusted(p, q) for p, q in zip(positions, wxyz, strict=True)]
+        self._block_positions, self._block_wxyz = list(positions), list(wxyz)
         self._block_operator, self._block_times, self._block_index = operator, times, 0
 
     def step(self) -> StepResult:
@@ -290,7 +312,7 @@ class Session:
         sim, controller, predictor = self.sim, self.controller, self.predictor
         realism = self.realism
         dt = sim.control_dt
-        self._advance_handle(dt)
+        handle_position, handle_wxyz = self._advance_handle(dt)
         t = sim.time
         q = sim.q
         force = sim.probe_contact_force()
@@ -300,11 +322,10 @@ class Session:
         # Without latency nothing is in flight: the prediction is the measurement, and the
         # controller's one-configuration path is the cheaper one.
         latency = predictor.latency_cycles > 0
-        handle = self._handle
         result = controller.step(
             q_measured,
-            handle.position,
-            handle.wxyz,
+            handle_position,
+            handle_wxyz,
             predictor.predict(q_measured) if latency and controller.params.prediction else None,
             self._dq_sent,
         )
