@@ -208,7 +208,7 @@ def _check_time(t: float) -> float:
 def _check_times(times: Sequence[float]) -> np.ndarray:
     """Validate query times (s since start) as `_check_time` does; return them as an array."""
     t = np.array(times, dtype=float)
-    if all(type(time) is float for time in times) and bool(np.all(t >= 0.0) & np.all(t < math.inf)):
+    if set(map(type, times)) <= {float} and bool(np.all(t >= 0.0) & np.all(t < math.inf)):
         return t  # the session's blocks: one test over the array
     return np.array([_check_time(time) for time in times], dtype=float)
 
