@@ -118,6 +118,9 @@ class Simulation:
         self._q_ref = self.data.qpos.copy()
         self._footprint = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, FOOTPRINT_GEOM)
         self._force6 = np.zeros(6)
+        # With elliptic cones a contact's normal force is its first constraint force
+        # (what mj_contactForce copies out); pyramidal ones are decoded by mj_contactForce.
+        self._elliptic = model.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
         self._contact_force: float | None = None  # of the current physics state
         self._feedforward = self.servo.inertia_feedforward
         self._dq_prev = np.zeros(model.nv)
@@ -220,9 +223,18 @@ class Simulation:
         if data.ncon == 0:
             return 0.0
         total = 0.0
-        # The contacts' geom pairs in one array (an item `data.contact[i]` costs a microsecond).
-        for i, pair in enumerate(data.contact.geom.tolist()):
-            if self._footprint in pair:
+        footprint = self._footprint
+        # The contacts' fields as whole arrays (an item `data.contact[i]` costs a microsecond).
+        contact = data.contact
+        if self._elliptic:
+            efc_force = data.efc_force
+            pairs = contact.geom.tolist()
+            for pair, address in zip(pairs, contact.efc_address.tolist(), strict=True):
+                if footprint in pair and address >= 0:  # mj_contactForce's normal component
+                    total += float(efc_force[address])
+            return total
+        for i, pair in enumerate(contact.geom.tolist()):
+            if footprint in pair:
                 mujoco.mj_contactForce(self.model, data, i, self._force6)
                 total += float(self._force6[0])
         return total

@@ -232,3 +232,31 @@ def test_the_reused_row_buffer_never_aliases_the_stored_rows() -> None:
     for name in session._fixture_names:
         assert last[columns.index(f"{name}_error")] == state.errors.get(name, 0.0)
         assert last[columns.index(f"{name}_violation")] == state.violations.get(name, 0.0)
+
+
+# ----- the probe's contact force ----------------------------------------------------------
+
+
+@pytest.mark.parametrize("cone", ["elliptic", "pyramidal"])
+def test_the_contact_force_is_mj_contact_forces_sum_to_the_bit(cone: str) -> None:
+    import mujoco
+
+    session = Session.load("stratus_force")
+    sim = session.sim
+    if cone == "pyramidal":
+        sim.model.opt.cone = mujoco.mjtCone.mjCONE_PYRAMIDAL
+        sim._elliptic = False
+    force6 = np.zeros(6)
+    touched = 0
+    for _ in range(40):
+        session.run(0.05)
+        expected = 0.0
+        for i in range(sim.data.ncon):
+            contact = sim.data.contact[i]
+            if sim._footprint in (contact.geom1, contact.geom2):
+                mujoco.mj_contactForce(sim.model, sim.data, i, force6)
+                expected += float(force6[0])
+        got = sim._sum_contact_force()
+        assert got == expected and math.copysign(1.0, got) == math.copysign(1.0, expected)
+        touched += expected > 0.0
+    assert touched > 10  # the probe pressed for most of the run
