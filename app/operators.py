@@ -205,11 +205,16 @@ def _check_time(t: float) -> float:
     return float(t)
 
 
-def _check_times(times: Sequence[float]) -> np.ndarray:
+def _check_times(times: Sequence[float] | np.ndarray) -> np.ndarray:
     """Validate query times (s since start) as `_check_time` does; return them as an array."""
+    if isinstance(times, np.ndarray) and times.dtype == np.float64:
+        t = times  # the session's blocks: one test over the array
+        if bool(np.all(t >= 0.0) & np.all(t < math.inf)):
+            return t.copy()
+        return np.array([_check_time(time) for time in t.tolist()], dtype=float)
     t = np.array(times, dtype=float)
     if set(map(type, times)) <= {float} and bool(np.all(t >= 0.0) & np.all(t < math.inf)):
-        return t  # the session's blocks: one test over the array
+        return t
     return np.array([_check_time(time) for time in times], dtype=float)
 
 
@@ -507,7 +512,7 @@ class Operator(abc.ABC):
     def duration(self) -> float:
         """Time the script needs to finish, s."""
 
-    def poses(self, times: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    def poses(self, times: Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Handle poses at many times [s]: (N, 3) positions [m] and (N, 4) wxyz, world frame.
 
         Row k is ``handle_pose(times[k])`` to the bit. This default asks `handle_pose` time by
@@ -515,7 +520,7 @@ class Operator(abc.ABC):
         """
         positions = np.empty((len(times), 3))
         wxyz = np.empty((len(times), 4))
-        for k, t in enumerate(times):
+        for k, t in enumerate(times.tolist() if isinstance(times, np.ndarray) else times):
             pose = self.handle_pose(t)
             positions[k] = pose.position
             wxyz[k] = pose.wxyz
@@ -591,7 +596,7 @@ class _Perturbed(Operator):
             positions[k], wxyz[k] = self._nominal(t)
         return positions, wxyz
 
-    def poses(self, times: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    def poses(self, times: Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Handle poses at many times [s], one array operation per term over all of them.
 
         Row k is ``handle_pose(times[k])`` to the bit: the same IEEE operations per element

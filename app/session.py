@@ -298,13 +298,13 @@ class Session:
             self._block_positions, self._block_wxyz = [pose.position], [pose.wxyz]
             self._block_operator, self._block_times, self._block_index = operator, [t], 0
             return
-        times = []
-        for _ in range(OPERATOR_BLOCK):
-            times.append(t)
-            t += dt
+        # t, t + dt, (t + dt) + dt, …: accumulate adds left to right, as the cycles do.
+        steps = np.full(OPERATOR_BLOCK, dt)
+        steps[0] = t
+        times = np.add.accumulate(steps)
         positions, wxyz = operator.poses(times)
         self._block_positions, self._block_wxyz = list(positions), list(wxyz)
-        self._block_operator, self._block_times, self._block_index = operator, times, 0
+        self._block_operator, self._block_times, self._block_index = operator, times.tolist(), 0
 
     def step(self) -> StepResult:
         """One control cycle: handle → QP → joint servos → physics, recorded."""

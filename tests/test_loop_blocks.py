@@ -90,6 +90,16 @@ def test_poses_reject_a_bad_time_as_handle_pose_does() -> None:
             operator.handle_pose(bad)
         with pytest.raises(caught.type):
             operator.poses([0.0, bad])
+        with pytest.raises(caught.type):
+            operator.poses(np.array([0.0, bad]))
+
+
+def test_poses_take_a_list_or_an_array_of_times_alike() -> None:
+    for name, operator in _operators().items():
+        times = _times(300)
+        from_list, from_array = operator.poses(times), operator.poses(np.array(times))
+        for a, b in zip(from_list, from_array, strict=True):
+            assert a.tobytes() == b.tobytes(), name
 
 
 def test_the_session_hands_out_each_cycles_pose_across_blocks() -> None:
@@ -103,6 +113,7 @@ def test_the_session_hands_out_each_cycles_pose_across_blocks() -> None:
         session.step()
         handles.append(session.handle)
     assert times == _times(len(times), session.sim.control_dt)
+    assert session._block_times[:20] == times[OPERATOR_BLOCK:]  # the block's own times
     for t, handle in zip(times, handles, strict=True):  # earlier handles kept their numbers
         pose = operator.handle_pose(t)
         assert handle.position.tobytes() == pose.position.tobytes()
