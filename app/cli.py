@@ -290,6 +290,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     # (the imports below take a second or more).
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
+        from server.ports import API, VIEW, check_free
+
+        # A taken port fails now, before the engine's and the server's imports (seconds).
+        check_free(args.host, args.port, VIEW)
+        check_free(args.host, args.api_port, API)
         from .exercise import DEFAULT_EXERCISE, exercise_path
 
         exercise = DEFAULT_EXERCISE if args.exercise is None else args.exercise

@@ -3,7 +3,8 @@ stations (a process per running attempt, `server.stations`).
 
 Browser access to both is checked by one `AccessPolicy` (server/security.py).
 
-Both ports are checked before anything heavy starts: a taken port is a `PortInUseError` (exit
+Both ports are checked before anything heavy starts (`scanguide serve` checks them with
+`server.ports` even before importing this module): a taken port is a `PortInUseError` (exit
 code 2, one line naming it). The API's socket is bound here and handed to uvicorn, so nothing can
 take it in between; viser binds its own, so its port is checked again once it runs (it would
 quietly move on to the next free one). SIGINT and SIGTERM both stop every part and exit with 0.
@@ -12,10 +13,8 @@ quietly move on to the next free one). SIGINT and SIGTERM both stop every part a
 from __future__ import annotations
 
 import contextlib
-import errno
 import gc
 import signal
-import socket
 import threading
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -23,7 +22,6 @@ from types import FrameType
 
 import uvicorn
 
-from app.errors import ScanguideError
 from app.exercise import DEFAULT_EXERCISE
 from app.runtime import SimulationRunner
 from app.training.store import TrainingStore, default_db_path
@@ -31,43 +29,11 @@ from app.training.store import TrainingStore, default_db_path
 from .api import create_app
 from .imaging import ImagingService
 from .limits import uvicorn_config
+from .ports import API, VIEW, PortInUseError, bind_port
 from .replays import ReplayPool
 from .security import AccessPolicy
 from .stations import StationPool
 from .stratus_live import LiveReconstructions
-
-VIEW = "3-D view"
-API = "API"
-
-
-class PortInUseError(ScanguideError):
-    """A port `scanguide serve` needs is taken (by another server, or an earlier scanguide)."""
-
-    def __init__(self, port: int, role: str, host: str) -> None:
-        super().__init__(f"port {port} ({role}) is in use on {host}")
-        self.port = port
-
-
-def bind_port(host: str, port: int, role: str) -> socket.socket:
-    """A TCP socket bound to (host, port), not yet listening.
-
-    Like uvicorn and viser it sets SO_REUSEADDR: a closed connection in TIME_WAIT is no
-    conflict, a listening socket is.
-
-    Raises:
-        PortInUseError: another socket holds the port.
-    """
-    family = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0][0]
-    sock = socket.socket(family, socket.SOCK_STREAM)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    try:
-        sock.bind((host, port))
-    except OSError as exc:
-        sock.close()
-        if exc.errno == errno.EADDRINUSE:
-            raise PortInUseError(port, role, host) from None
-        raise
-    return sock
 
 
 def _stop_requested(signum: int, frame: FrameType | None) -> None:
