@@ -351,21 +351,22 @@ class Controller:
         Returns:
             (Δp, r, wxyz): views of the controller's buffers, overwritten by the next step.
         """
-        prm = self.params
         p, _, R_flat = self._lin_tip
         step_kernels.spring_step(
-            p,
-            R_flat,
-            target_position,
-            target_wxyz,
-            min(prm.gain * prm.dt, 1.0),
-            prm.max_linear_speed * prm.dt,
-            prm.max_angular_speed * prm.dt,
-            self._dx,
-            self._lin_wxyz,
+            p, R_flat, target_position, target_wxyz, *self._spring(), self._dx, self._lin_wxyz
         )
         dp, rotvec, tip_wxyz = self._dp, self._rotvec, self._lin_wxyz
         return dp, rotvec, tip_wxyz
+
+    def _spring(self) -> tuple[float, float, float]:
+        """The spring's gain per cycle k = min(K·Δt, 1) and its linear [m] and angular [rad]
+        steps, the speed limits times Δt."""
+        prm = self.params
+        return (
+            min(prm.gain * prm.dt, 1.0),
+            prm.max_linear_speed * prm.dt,
+            prm.max_angular_speed * prm.dt,
+        )
 
     @property
     def tip_wxyz(self) -> np.ndarray:
@@ -418,9 +419,7 @@ class Controller:
             R_flat,
             target_position,
             target_wxyz,
-            min(prm.gain * prm.dt, 1.0),
-            prm.max_linear_speed * prm.dt,
-            prm.max_angular_speed * prm.dt,
+            *self._spring(),
             self._w,
             self._J,
             prm.damping,
