@@ -315,8 +315,9 @@ def warm_up() -> None:
         JtJ,
     )
     limits = np.stack((np.ones(6), -np.ones(6)))
-    # The box is the first columns of the row stack's bounds: a strided view, as here.
-    box = np.zeros((2, 24))[:, :6]
-    joint_box(limits, np.zeros(6), 0.95, 0.006, np.zeros(6), math.inf, box)
+    # The box is the first columns of the row stack's bounds: a strided view, or the whole
+    # (contiguous) array when there are no fixture rows.
+    for box in (np.zeros((2, 24))[:, :6], np.zeros((2, 6))):
+        joint_box(limits, np.zeros(6), 0.95, 0.006, np.zeros(6), math.inf, box)
     slots = np.array([0, 1]), np.array([1, 2])
     row_report(J, dx, dx, np.zeros(12), 6, *slots, dx, np.zeros(2), np.zeros(2, dtype=np.bool_))

@@ -292,3 +292,21 @@ def test_row_report_is_the_per_fixture_loop(seed: int, with_multipliers: bool) -
     for s, (start, stop) in enumerate(zip(starts, stops, strict=True)):
         assert worst[s] == max(0.0, max(short[start:stop], default=0.0))
         assert active[s] == (with_multipliers and bool(np.any(lam[nv + start : nv + stop] != 0)))
+
+
+def test_the_loop_compiles_none_of_them() -> None:
+    """Every shipped exercise runs on the kernels `warm_up` compiled when its controller was
+    built: a compilation mid-run would stall the 500 Hz loop for a second or more."""
+    from numba.core.registry import CPUDispatcher
+
+    from app.exercise import list_exercises
+    from app.session import Session
+
+    kernels = [k for k in vars(step_kernels).values() if isinstance(k, CPUDispatcher)]
+    sessions = [Session.load(name) for name in list_exercises()]  # each warms the kernels up
+    before = [len(k.signatures) for k in kernels]
+    for session in sessions:
+        for _ in range(20):
+            session.step()
+    assert [len(k.signatures) for k in kernels] == before
+    assert {"tracking_objective", "joint_box", "row_report"} <= {k.__name__ for k in kernels}
