@@ -360,12 +360,13 @@ class Controller:
 
     def _spring(self) -> tuple[float, float, float]:
         """The spring's gain per cycle k = min(K·Δt, 1) and its linear [m] and angular [rad]
-        steps, the speed limits times Δt."""
+        steps, the speed limits times Δt (floats: an int would make the kernels compile anew,
+        as would any scalar handed to them, hence the float() at each call)."""
         prm = self.params
         return (
-            min(prm.gain * prm.dt, 1.0),
-            prm.max_linear_speed * prm.dt,
-            prm.max_angular_speed * prm.dt,
+            float(min(prm.gain * prm.dt, 1.0)),
+            float(prm.max_linear_speed * prm.dt),
+            float(prm.max_angular_speed * prm.dt),
         )
 
     @property
@@ -422,8 +423,8 @@ class Controller:
             *self._spring(),
             self._w,
             self._J,
-            prm.damping,
-            threshold,
+            float(prm.damping),
+            float(threshold),
             self._dx,
             self._lin_wxyz,
             H,
@@ -448,14 +449,14 @@ class Controller:
         acceleration limit |Δq − Δq_prev| ≤ q̈_max·Δt²."""
         prm = self.params
         # Without a previous command (or an acceleration limit) the kernel skips the window.
-        change = prm.joint_acceleration_limit * prm.dt * prm.dt
+        change = float(prm.joint_acceleration_limit * prm.dt * prm.dt)
         if dq_previous is None or not math.isfinite(change):
             dq_previous, change = self._no_previous, math.inf
         step_kernels.joint_box(
             self._limits,
             q,
-            prm.position_limit_gain,
-            prm.joint_speed_limit * prm.dt,
+            float(prm.position_limit_gain),
+            float(prm.joint_speed_limit * prm.dt),
             dq_previous,
             change,
             self._stack.box,
@@ -548,8 +549,8 @@ class Controller:
         stack.fill(
             self._lin_pose,
             self.frame_jacobian,
-            approach=prm.approach_fraction,
-            recovery=prm.recovery_speed * prm.dt,
+            approach=float(prm.approach_fraction),
+            recovery=float(prm.recovery_speed * prm.dt),
         )
         H, f = self._objective(target_position, target_wxyz)
         errors, violations = self._fixture_errors()

@@ -37,9 +37,11 @@ from .rotations import rotate_world, rotation_angle
 from .simulation import Simulation
 from .stratus import StratusMeter, meter_from_spec
 
-#: Control cycles of the scripted hand computed at once (1 s at 500 Hz): one array
-#: operation per term for all of them instead of Python arithmetic per cycle.
-OPERATOR_BLOCK = 500
+#: Control cycles of the scripted hand computed at once (0.1 s at 500 Hz): one array
+#: operation per term for all of them instead of Python arithmetic per cycle. Small enough that
+#: computing a block (≈ 2–4 µs a pose on turning scripts) stays far inside one control period
+#: of the live loop; 500 took 1–2 ms, a missed 2 ms deadline once a second.
+OPERATOR_BLOCK = 50
 
 
 @dataclass(frozen=True)

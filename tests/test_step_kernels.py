@@ -295,15 +295,25 @@ def test_row_report_is_the_per_fixture_loop(seed: int, with_multipliers: bool) -
 
 
 def test_the_loop_compiles_none_of_them() -> None:
-    """Every shipped exercise runs on the kernels `warm_up` compiled when its controller was
-    built: a compilation mid-run would stall the 500 Hz loop for a second or more."""
+    """Every shipped exercise, and one with integer parameters, runs on the kernels compiled
+    before its loop: a compilation mid-run would stall the 500 Hz loop for a second or more."""
     from numba.core.registry import CPUDispatcher
 
+    import app.row_kernels
     from app.exercise import list_exercises
     from app.session import Session
 
-    kernels = [k for k in vars(step_kernels).values() if isinstance(k, CPUDispatcher)]
+    kernels = [
+        k
+        for module in (step_kernels, app.row_kernels)
+        for k in vars(module).values()
+        if isinstance(k, CPUDispatcher)
+    ]
     sessions = [Session.load(name) for name in list_exercises()]  # each warms the kernels up
+    # Integer parameters (as TOML and --set give them) reach the kernels as floats.
+    integers = ["damping=1", "position_limit_gain=1", "approach_fraction=1", "gain=20"]
+    overrides = [f"controller.{value}" for value in integers]
+    sessions.append(Session.load("stratus_line", overrides=overrides))
     before = [len(k.signatures) for k in kernels]
     for session in sessions:
         for _ in range(20):
