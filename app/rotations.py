@@ -48,17 +48,7 @@ def rotate_world(wxyz: np.ndarray, rotvec_world: np.ndarray) -> np.ndarray:
     return quat_mul(quat_from_rotvec(rotvec_world), wxyz)
 
 
-def rotation_angle(
-    R_a: np.ndarray, R_b: np.ndarray, *, products: np.ndarray | None = None
-) -> float:
-    """Angle [rad] of the rotation between two rotation matrices, from trace(R_aᵀ R_b).
-
-    Args:
-        R_a: (3, 3) rotation matrix.
-        R_b: (3, 3) rotation matrix.
-        products: Optional (3, 3) buffer for the elementwise product (a per-step caller's).
-    """
-    # The trace as one elementwise product.
-    products = np.multiply(R_a, R_b, out=products)
-    cos = (float(products.sum()) - 1.0) / 2.0
+def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    """Angle [rad] of the rotation between two rotation matrices, from trace(R_aᵀ R_b)."""
+    cos = (float((R_a * R_b).sum()) - 1.0) / 2.0  # the trace as one elementwise product
     return math.acos(min(1.0, max(-1.0, cos)))

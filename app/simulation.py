@@ -178,12 +178,7 @@ class Simulation:
         # blocked arm cannot wind it up. Set point at mid-period: moving exactly at Δq/Δt, the
         # position error averages to zero.
         # The kernel changes no contact; the force is the one the session read this cycle.
-        touches = False
-        if self._feedforward:
-            force = self._contact_force
-            if force is None:
-                force = self.probe_contact_force()
-            touches = force > FEEDFORWARD_CONTACT_FORCE
+        touches = self._feedforward and self._probe_touches()
         servo_set_point(
             np.asarray(dq, dtype=float),
             self._q_ref,
