@@ -37,11 +37,12 @@ from .rotations import rotate_world, rotation_angle
 from .simulation import Simulation
 from .stratus import StratusMeter, meter_from_spec
 
-#: Control cycles of the scripted hand computed at once (0.1 s at 500 Hz): one array
-#: operation per term for all of them instead of Python arithmetic per cycle. Small enough that
-#: computing a block (≈ 2–4 µs a pose on turning scripts) stays far inside one control period
-#: of the live loop; 500 took 1–2 ms, a missed 2 ms deadline once a second.
-OPERATOR_BLOCK = 50
+#: Control cycles of the scripted hand computed at once (0.4 s at 500 Hz): one array
+#: operation per term for all of them instead of Python arithmetic per cycle. A block costs
+#: ≈ 0.1 ms plus ≈ 1–3 µs a pose (turning scripts make each turn's quaternion with MuJoCo), so
+#: 200 keeps the fixed part small per cycle and a block inside one 2 ms period of the live loop,
+#: where 500 took up to 2 ms inside a run.
+OPERATOR_BLOCK = 200
 
 
 @dataclass(frozen=True)
