@@ -60,7 +60,7 @@ import mujoco
 import numpy as np
 from scipy.linalg import lapack
 
-from . import step_kernels
+from . import error_kernels, step_kernels
 from .errors import InvalidPoseError
 from .model import TIP_SITE, UR5_MAX_JOINT_SPEED, site_id
 from .rotations import rotate_world
@@ -463,24 +463,39 @@ class Controller:
         )
 
     def _fixture_errors(self) -> tuple[dict[str, float], dict[str, float]]:
-        """Every enabled fixture's error and violation on the measured configuration."""
-        errors: dict[str, float] = {}
-        violations: dict[str, float] = {}
-        outside = False
+        """Every enabled fixture's error and violation on the measured configuration.
+
+        The line, plane and direction fixtures on the controller's frame in one compiled call
+        (`app.error_kernels`); any other fixture by its Python `error`, written in first.
+        """
+        stack = self._stack
+        if not stack.slots:
+            self._measured_outside = False
+            return {}, {}
+        errors, tolerances = stack.errors, stack.tolerances
         views = self._measured_views
-        for slot in self._stack.slots:
-            fixture = slot.fixture
+        for index, fixture in stack.python_errors:
             pose = views.get(fixture.frame)
             if pose is None:
                 pose = self._pose(self.configuration, fixture.frame)
-            err = fixture.error(*pose)
-            tolerance = fixture.tolerance
-            errors[fixture.name] = err
-            violations[fixture.name] = err - tolerance if err > tolerance else 0.0
-            if err - tolerance > slot.alarm:
-                outside = True
-        self._measured_outside = outside
-        return errors, violations
+            errors[index] = fixture.error(*pose)
+            tolerances[index] = fixture.tolerance  # may follow a commanded depth
+        p, _, R_flat = self._tip_views[id(self.configuration)]
+        self._measured_outside = error_kernels.fixture_errors(
+            stack.error_kinds,
+            stack.error_params,
+            p,
+            R_flat,
+            tolerances,
+            stack.alarms,
+            errors,
+            stack.violations,
+        )
+        names = stack.names
+        return (
+            dict(zip(names, errors.tolist(), strict=True)),
+            dict(zip(names, stack.violations.tolist(), strict=True)),
+        )
 
     def _kinematics(self, configuration: mink.Configuration, q: np.ndarray) -> None:
         """Site poses and what mj_jacSite needs (mink's `Configuration.update`, inlined)."""
@@ -629,23 +644,27 @@ class Controller:
                 self._worst,
                 self._at_bound,
             )
-            active_names, short_guidance, active_safety = [], [], []
-            for (name, _, _, is_safety), worst, at_bound in zip(
-                stack.owners, self._worst.tolist(), self._at_bound.tolist(), strict=True
-            ):
-                shortfalls[name] = worst
-                if at_bound:
-                    active_names.append(name)
-                    if is_safety:
-                        active_safety.append(name)
-                if worst > _SHORT:
-                    if not is_safety:
-                        short_guidance.append(name)
-                    elif status == "optimal":
-                        status = "relaxed"
-            active = tuple(active_names)
-            if short_guidance and active_safety:
-                yielded = tuple((g, s) for g in short_guidance for s in active_safety)
+            worst = self._worst.tolist()
+            at_bound = self._at_bound.tolist()
+            shortfalls = dict(zip(stack.names, worst, strict=True))
+            # Mostly no row is at its bound and none short: nothing more to name.
+            if True in at_bound or max(worst) > _SHORT:
+                active_names, short_guidance, active_safety = [], [], []
+                for (name, _, _, is_safety), shortfall, bound in zip(
+                    stack.owners, worst, at_bound, strict=True
+                ):
+                    if bound:
+                        active_names.append(name)
+                        if is_safety:
+                            active_safety.append(name)
+                    if shortfall > _SHORT:
+                        if not is_safety:
+                            short_guidance.append(name)
+                        elif status == "optimal":
+                            status = "relaxed"
+                active = tuple(active_names)
+                if short_guidance and active_safety:
+                    yielded = tuple((g, s) for g in short_guidance for s in active_safety)
             if status == "optimal" and self._measured_outside:
                 # The QP met every row, but the measured tip is outside a tolerance (a
                 # violation being recovered, or the servo past the wall): not "optimal".

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from .alarms import alarm_threshold
+from .fixtures.base import changes
 from .row_kernels import affine_h, fill_stack, product_rows
 
 if TYPE_CHECKING:
@@ -96,6 +97,9 @@ class RowStack:
         self.frame = frame
         self.head_rows = head
         self._signature: list[tuple[Fixture, bool, int, str]] = []
+        # The fixture list and `fixtures.base.changes()` the layout was last checked against.
+        self._checked: list[Fixture] = []
+        self._checked_changes = -1
         # Rows already computed by a rebuild this cycle (slot index → (H, h)): a fixture's
         # rows() may keep state (a closest-point search), so it is never called twice a cycle.
         self._fresh: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -152,6 +156,21 @@ class RowStack:
         self._slot_bounds = np.array([0] + [s.stop for s in slots], dtype=np.int64)
         self._no_point = np.zeros(3)
         self.short = np.empty(m)  # the caller's workspace for h − A Δq
+        # Each slot's error on the measured configuration (`app.error_kernels`): the compiled
+        # kinds of the fixtures on the controller's frame, and the others' Python `error`.
+        self.names = [slot.fixture.name for slot in slots]
+        self.error_kinds = np.zeros(len(slots), dtype=np.int64)
+        self.error_params = np.zeros((len(slots), 6))
+        self.tolerances = np.array([float(slot.fixture.tolerance) for slot in slots])
+        self.alarms = np.array([slot.alarm for slot in slots])
+        self.errors, self.violations = np.zeros(len(slots)), np.zeros(len(slots))
+        self.python_errors: list[tuple[int, Fixture]] = []
+        for index, slot in enumerate(slots):
+            compiled = slot.fixture.error_kernel() if slot.fixture.frame == self.frame else None
+            if compiled is None:
+                self.python_errors.append((index, slot.fixture))
+            else:
+                self.error_kinds[index], self.error_params[index] = compiled
         # Every cycle's work per slot, bound once to its rows (views made here, not per cycle).
         self._kernels: list[tuple[str, RowKernel]] = []
         for slot in slots:
@@ -173,19 +192,21 @@ class RowStack:
             pose: (position [m], rotation matrix) of a frame where the step linearises: a
                 fixture that is not affine tells its row count by its rows there.
         """
+        # The common case in one comparison: the same fixtures (a list compares its items by
+        # identity first) and no fixture anywhere changed since the last check.
+        count = changes()
+        if count == self._checked_changes and fixtures == self._checked:
+            return
         signature = self._signature
-        if len(signature) == len(fixtures):
-            for fixture, (known, enabled, revision, frame) in zip(fixtures, signature, strict=True):
-                if (
-                    fixture is not known
-                    or fixture.enabled != enabled
-                    or fixture.revision != revision
-                    or fixture.frame != frame
-                ):
-                    break
-            else:
-                return
-        self._rebuild(fixtures, pose)
+        if len(signature) != len(fixtures) or any(
+            fixture is not known
+            or fixture.enabled != enabled
+            or fixture.revision != revision
+            or fixture.frame != frame
+            for fixture, (known, enabled, revision, frame) in zip(fixtures, signature, strict=True)
+        ):
+            self._rebuild(fixtures, pose)
+        self._checked, self._checked_changes = list(fixtures), count
 
     def _rebuild(self, fixtures: Sequence[Fixture], pose: PoseOf) -> None:
         slots: list[Slot] = []

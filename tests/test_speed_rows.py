@@ -28,6 +28,7 @@ from app.fixtures import (
     PointFixture,
     RcmFixture,
 )
+from app.fixtures.base import changes
 from app.fixtures.polygon import polygon_normals
 from app.model import load_model, site_id
 from app.row_kernels import closest_sample, fill_stack, sample_blocks
@@ -215,6 +216,40 @@ def test_revision_changes_on_rebuild_only() -> None:
     assert line.revision not in (first, second)
     other = line.prepared(n=7)
     assert other.revision != line.revision
+
+
+def test_changes_counts_every_change_a_layout_depends_on(model: mujoco.MjModel) -> None:
+    """`RowStack.sync` skips its per-fixture check while `changes()` stays put: every toggle,
+    frame move, rebuild and adoption must move it, and a stack synced between a `prepared`
+    copy and its adoption must still see the adoption."""
+    line = LineFixture("line", "probe_tip", point=[0, 0, 0], direction=[0, 1, 0], eps=1e-3)
+    steps = [
+        lambda: setattr(line, "enabled", False),
+        lambda: setattr(line, "enabled", True),
+        lambda: setattr(line, "frame", "probe_shaft"),
+        lambda: line.set_params(eps=2e-3),
+        lambda: line.adopt(line.prepared(n=6)),
+    ]
+    for step in steps:
+        before = changes()
+        step()
+        assert changes() > before
+    arm = _Arm(model, Q_WORK)
+    stack = RowStack(model.nv, "probe_tip")
+    fixtures: list[Fixture] = [line]
+    line.frame = "probe_tip"
+    _fill(stack, fixtures, arm, 0.5, 1e-4)
+    prepared = line.prepared(n=12)
+    _fill(stack, fixtures, arm, 0.5, 1e-4)  # synced while only the copy is new
+    assert stack.m == 6
+    line.adopt(prepared)
+    _fill(stack, fixtures, arm, 0.5, 1e-4)
+    assert stack.m == 12
+    A, h, _ = _reference(fixtures, arm, 0.5, 1e-4)
+    np.testing.assert_allclose(stack.A, A, rtol=0, atol=1e-15)
+    fixtures[0] = LineFixture("line", "probe_tip", point=[0, 0, 0], direction=[1, 0, 0], eps=1e-3)
+    _fill(stack, fixtures, arm, 0.5, 1e-4)  # a list item replaced: a new layout
+    assert stack.slots[0].fixture is fixtures[0]
 
 
 def _rotation(rng: np.random.Generator) -> np.ndarray:
