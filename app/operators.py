@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app import operator_kernels
 from app.errors import ExerciseError, InvalidPoseError, UnknownNameError
 from app.rotations import quat_conj, quat_from_rotvec, quat_mul, rotvec_from_quat
 
@@ -338,18 +339,6 @@ class Push:
             return 0.5 * (1.0 - math.cos(math.pi * (1.0 - u) / ramp))
         return 1.0
 
-    def weights(self, t: np.ndarray) -> np.ndarray:
-        """`weight` at each of the times ``t`` (N,) [s], the same operations elementwise."""
-        u = (t - self.start) / self.duration
-        ramp = PUSH_RAMP_FRACTION
-        weights = np.ones_like(u)
-        rising = u < ramp
-        weights[rising] = 0.5 * (1.0 - np.cos(math.pi * u[rising] / ramp))
-        falling = (u > 1.0 - ramp) & ~rising
-        weights[falling] = 0.5 * (1.0 - np.cos(math.pi * (1.0 - u[falling]) / ramp))
-        weights[(u <= 0.0) | (u >= 1.0)] = 0.0
-        return weights
-
 
 class Tremor:
     """Physiological tremor: a sum of sinusoids per translational axis.
@@ -585,38 +574,57 @@ class _Perturbed(Operator):
         """Tremor plus push displacement at ``t`` (s), (3,) m, world frame."""
         return np.array(self._displacement(_check_time(t)))
 
-    def _nominals(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Nominal (N, 3) positions [m] and (N, 4) wxyz at checked times (N,) [s], new arrays.
+    @abc.abstractmethod
+    def _path(self) -> operator_kernels.Path:
+        """The nominal path as `operator_kernels.perturbed_poses` takes it (new arrays)."""
 
-        Row k is ``_nominal(times[k])`` to the bit; this default asks it time by time.
-        """
-        positions = np.empty((len(times), 3))
-        wxyz = np.empty((len(times), 4))
-        for k, t in enumerate(times.tolist()):
-            positions[k], wxyz[k] = self._nominal(t)
-        return positions, wxyz
+    @functools.cached_property
+    def _kernel_inputs(self) -> tuple[operator_kernels.Path, operator_kernels.Perturbation]:
+        """The block kernel's path and perturbation (tremor and pushes), made once."""
+        tremor = self.tremor
+        pushes = self.pushes
+        perturbation = operator_kernels.Perturbation(
+            tremor_on=bool(tremor.amplitude != 0.0),
+            tremor_amplitudes=np.array(tremor.component_amplitudes, dtype=float),
+            tremor_omega=np.array(tremor._omega, dtype=float),
+            tremor_phases=np.array(tremor.phases, dtype=float),
+            push_starts=np.array([push.start for push in pushes], dtype=float),
+            push_durations=np.array([push.duration for push in pushes], dtype=float),
+            push_offsets=np.array([push.offset_xyz for push in pushes], dtype=float).reshape(-1, 3),
+            ramp=float(PUSH_RAMP_FRACTION),
+        )
+        return self._path(), perturbation
+
+    @functools.cached_property
+    def _turns_in_python(self) -> bool:
+        """Whether the path turns and the kernel's turns are not MuJoCo's here: then `poses`
+        asks `handle_pose` time by time."""
+        return not operator_kernels.TURNS_AS_MUJOCO and bool(self._kernel_inputs[0].rotates.any())
 
     def poses(self, times: Sequence[float] | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Handle poses at many times [s], one array operation per term over all of them.
+        """Handle poses at many times [s]: (N, 3) positions [m] and (N, 4) wxyz, world frame.
 
-        Row k is ``handle_pose(times[k])`` to the bit: the same IEEE operations per element
-        (numpy's sin and cos are the math module's here; `tests/test_operators.py` checks).
+        One compiled call for the block (`operator_kernels.perturbed_poses`). Row k is
+        ``handle_pose(times[k])`` to the bit: the same IEEE operations in the same order
+        (tests/test_operator_kernels.py checks).
+
+        Raises:
+            InvalidPoseError: If a time is not a finite number ≥ 0.
         """
-        t = _check_times(times)
-        positions, wxyz = self._nominals(t)
-        tremor = self.tremor
-        if tremor.amplitude != 0.0:
-            # As `Tremor.at`: Σ_k sin(ω_k t + φ_k) per axis, then the axis's amplitude.
-            angles = t[:, None, None] * tremor._omega + tremor.phases
-            displacement = np.sin(angles).sum(axis=-1) * tremor.component_amplitudes
+        if (
+            isinstance(times, np.ndarray)
+            and times.dtype == np.float64
+            and times.ndim == 1
+            and times.flags.c_contiguous
+        ):
+            t = times  # the session's blocks: checked by the kernel
         else:
-            displacement = np.zeros((len(t), 3))
-        for push in self.pushes:
-            weights = push.weights(t)
-            moved = weights != 0.0  # only there: `_displacement` skips a zero weight
-            if np.any(moved):
-                displacement[moved] += weights[moved, None] * push.offset
-        positions += displacement  # nominal + (tremor + pushes), `handle_pose`'s order
+            t = _check_times(times)
+        if self._turns_in_python:
+            return super().poses(t)
+        positions, wxyz = np.empty((len(t), 3)), np.empty((len(t), 4))
+        if not operator_kernels.poses(t, *self._kernel_inputs, positions, wxyz):
+            _check_times(t)  # raises InvalidPoseError naming the bad time
         return positions, wxyz
 
     def handle_pose(self, t: float) -> HandlePose:
@@ -689,13 +697,9 @@ class StaticOperator(_Perturbed):
         """The held pose (for any valid ``t``, s), a fresh quaternion."""
         return self._held_xyz, self._held_wxyz.copy()
 
-    def _nominals(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The held pose at every time, (N, 3) [m] and (N, 4) wxyz, new arrays."""
-        positions = np.empty((len(times), 3))
-        positions[:] = self._held_xyz
-        wxyz = np.empty((len(times), 4))
-        wxyz[:] = self._held_wxyz
-        return positions, wxyz
+    def _path(self) -> operator_kernels.Path:
+        """The held pose, no segments."""
+        return _kernel_path(np.array(self._held_xyz), self._held_wxyz, ())
 
 
 @dataclass(frozen=True)
@@ -726,6 +730,29 @@ class _Segment:
         """``p1`` as three Python floats, m."""
         x, y, z = self.p1.tolist()
         return (x, y, z)
+
+
+def _kernel_path(
+    start_position: np.ndarray, start_wxyz: np.ndarray, segments: Sequence[_Segment]
+) -> operator_kernels.Path:
+    """The nominal path for the block kernel: the start pose and the segments as arrays."""
+
+    def rows(key: str, width: int) -> np.ndarray:
+        values = [getattr(segment, key) for segment in segments]
+        return np.array(values, dtype=float).reshape(len(segments), width)
+
+    return operator_kernels.Path(
+        start_position=np.array(start_position, dtype=float),
+        start_wxyz=np.array(start_wxyz, dtype=float),
+        starts=np.array([segment.t_start for segment in segments], dtype=float),
+        lengths=np.array([segment.length for segment in segments], dtype=float),
+        p0=rows("p0", 3),
+        p1=rows("p1", 3),
+        q0=rows("q0", 4),
+        q1=rows("q1", 4),
+        rotvecs=rows("rotvec", 3),
+        rotates=np.array([segment.rotates for segment in segments], dtype=np.bool_),
+    )
 
 
 class WaypointOperator(_Perturbed):
@@ -859,37 +886,9 @@ class WaypointOperator(_Perturbed):
             wxyz = segment.q0.copy()
         return position, wxyz
 
-    def _nominals(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """`_nominal` at each checked time (N,) [s], segment by segment over the arrays.
-
-        The same operations elementwise; a turning segment's quaternions (MuJoCo's, one call
-        per pose) are made time by time.
-        """
-        positions = np.empty((len(times), 3))
-        wxyz = np.empty((len(times), 4))
-        index = np.searchsorted(np.array(self._starts), times, side="right") - 1
-        before = index < 0
-        positions[before] = self._start.position
-        wxyz[before] = self._start.wxyz
-        for i in np.unique(index[~before]).tolist():
-            segment = self._segments[i]
-            here = np.flatnonzero(index == i)
-            elapsed = times[here] - segment.t_start
-            done = elapsed >= segment.length
-            positions[here[done]] = segment.p1
-            wxyz[here[done]] = segment.q1
-            moving = here[~done]
-            if len(moving) == 0:
-                continue
-            s = elapsed[~done] / segment.length
-            r = 1.0 - s  # (1 − s)·p0 + s·p1, per coordinate
-            positions[moving] = r[:, None] * segment.p0 + s[:, None] * segment.p1
-            if segment.rotates:
-                for k, s_k in zip(moving.tolist(), s.tolist(), strict=True):
-                    wxyz[k] = quat_mul(segment.q0, quat_from_rotvec(s_k * segment.rotvec))
-            else:  # a pure translation: q0 ⊗ exp(0) is q0
-                wxyz[moving] = segment.q0
-        return positions, wxyz
+    def _path(self) -> operator_kernels.Path:
+        """The start pose and the segments."""
+        return _kernel_path(self._start.position, self._start.wxyz, self._segments)
 
 
 # --------------------------------------------------------------------------------------------
