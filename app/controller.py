@@ -374,6 +374,13 @@ class Controller:
         """The tip orientation (wxyz) at the last step's measured configuration (a copy)."""
         return self._tip_wxyz.copy()
 
+    def trace_view(self) -> tuple[np.ndarray, list[str], np.ndarray, np.ndarray]:
+        """What a trace row needs of the last step, as views overwritten by the next step:
+        the measured tip's wxyz, the enabled fixtures' names in stack order, and their errors
+        and violations in that order (the numbers of `StepResult.errors` and `violations`)."""
+        stack = self._stack
+        return self._tip_wxyz, stack.names, stack.errors, stack.violations
+
     def goal_pose(
         self, target_position: np.ndarray, target_wxyz: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray]:

@@ -36,6 +36,7 @@ from .recording import STATUS_CODES, Recorder, summarize, write_outputs_atomical
 from .rotations import rotate_world, rotation_angle
 from .simulation import Simulation
 from .stratus import StratusMeter, meter_from_spec
+from .trace_row import write_trace_row
 
 #: Control cycles of the scripted hand computed at once (0.4 s at 500 Hz): one array
 #: operation per term for all of them instead of Python arithmetic per cycle. A block costs
@@ -43,6 +44,8 @@ from .stratus import StratusMeter, meter_from_spec
 #: 200 keeps the fixed part small per cycle and a block inside one 2 ms period of the live loop,
 #: where 500 took up to 2 ms inside a run.
 OPERATOR_BLOCK = 200
+#: The status codes as the trace row's floats (an int would compile `write_trace_row` anew).
+_STATUS_VALUES = {status: float(code) for status, code in STATUS_CODES.items()}
 
 
 @dataclass(frozen=True)
@@ -134,14 +137,12 @@ class Session:
         self._block_index = 0
         self._fixture_names = [f.name for f in fixtures]
         self.recorder = Recorder(self._fixture_names, max_rows=max_trace_rows)
-        # The cycle's trace row, written in place (`Recorder` columns) and copied in by
-        # `Recorder.append`; views of its q, tip position and tip wxyz columns.
-        nq = model.nq
+        # The cycle's trace row, written in place (`app.trace_row`) and copied in by
+        # `Recorder.append`; and the recorder's column of each fixture the controller reports
+        # (remade when its stack's layout, hence its list of names, changes).
         self._row = np.zeros(len(self.recorder.columns))
-        self._row_q = self._row[1 : 1 + nq]
-        self._row_p = self._row[1 + nq : 4 + nq]
-        self._row_wxyz = self._row[4 + nq : 8 + nq]
-        self._force_column = 8 + nq
+        self._reported: list[str] | None = None
+        self._columns = np.zeros(0, dtype=np.int64)
         self._wall_time = 0.0
         self._last: StepResult | None = None
         self._last_time = 0.0
@@ -342,21 +343,26 @@ class Session:
         self._last_time, self._last_force = t, force
         sim.step(realism.delay(dq) if realism.latency_cycles != 0 else dq)
         # The row in place (`Recorder` columns), the fixtures' pairs in fixture order.
+        tip_wxyz, names, errors, violations = controller.trace_view()
+        if names is not self._reported:
+            column_of = {name: i for i, name in enumerate(self._fixture_names)}
+            self._columns = np.array([column_of.get(n, -1) for n in names], dtype=np.int64)
+            self._reported = names
         row = self._row
-        row[0] = t
-        self._row_q[:] = q
-        self._row_p[:] = p
-        self._row_wxyz[:] = controller.tip_wxyz  # computed by the step already
-        j = self._force_column
-        row[j] = force
-        errors, violations = result.errors, result.violations
-        for name in self._fixture_names:
-            row[j + 1] = errors.get(name, 0.0)
-            row[j + 2] = violations.get(name, 0.0)
-            j += 2
-        row[j + 1] = STATUS_CODES[result.status]
-        row[j + 2] = result.solve_time
-        row[j + 3] = time.perf_counter() - t_start
+        write_trace_row(
+            row,
+            t,
+            q,
+            p,
+            tip_wxyz,  # computed by the step already
+            force,
+            errors,
+            violations,
+            self._columns,
+            _STATUS_VALUES[result.status],
+            result.solve_time,
+            time.perf_counter() - t_start,
+        )
         self.recorder.append(row)
         self._last = result
         self._wall_time += time.perf_counter() - t_start

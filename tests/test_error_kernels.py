@@ -11,13 +11,10 @@ import mujoco
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from numba.core.registry import CPUDispatcher
 from scipy.spatial.transform import Rotation
 
-import app.error_kernels
 from app.controller import Controller
 from app.error_kernels import PYTHON, fixture_errors
-from app.exercise import list_exercises
 from app.fixtures import (
     CurveFixture,
     DirectionFixture,
@@ -27,7 +24,6 @@ from app.fixtures import (
     PointFixture,
 )
 from app.model import load_model
-from app.session import Session
 
 EXAMPLES = settings(max_examples=300, derandomize=True, deadline=None)
 SEEDS = st.integers(min_value=0, max_value=2**31 - 1)
@@ -143,13 +139,3 @@ def test_the_controller_reports_every_fixtures_own_error() -> None:
     result = controller.step(q, tip.xpos.copy(), target_wxyz)
     assert "line" not in result.errors
     assert dict(result.errors) == {n: e for n, e in expected.items() if n != "line"}
-
-
-def test_no_exercise_compiles_it_mid_run() -> None:
-    kernels = [k for k in vars(app.error_kernels).values() if isinstance(k, CPUDispatcher)]
-    sessions = [Session.load(name) for name in list_exercises()]
-    before = [len(k.signatures) for k in kernels]
-    for session in sessions:
-        for _ in range(5):
-            session.step()
-    assert kernels and [len(k.signatures) for k in kernels] == before

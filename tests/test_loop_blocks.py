@@ -13,6 +13,7 @@ import math
 import numpy as np
 import pytest
 
+from app.fixtures import PlaneFixture
 from app.operators import (
     HandlePose,
     Operator,
@@ -21,6 +22,7 @@ from app.operators import (
     WaypointOperator,
     freehand_operator,
 )
+from app.recording import STATUS_CODES
 from app.session import OPERATOR_BLOCK, Session
 from app.stratus import StratusMeter, _fold, _Running
 
@@ -243,6 +245,36 @@ def test_the_reused_row_buffer_never_aliases_the_stored_rows() -> None:
     for name in session._fixture_names:
         assert last[columns.index(f"{name}_error")] == state.errors.get(name, 0.0)
         assert last[columns.index(f"{name}_violation")] == state.violations.get(name, 0.0)
+
+
+def test_the_row_follows_fixtures_toggled_and_added_mid_run() -> None:
+    """The row's fixture columns come from the controller's arrays through a column map
+    remade with the stack's layout: a disabled fixture reads 0, a re-enabled one its error,
+    and a fixture the recorder lacks (the force law's cap, one added live) none."""
+    session = Session.load("stratus_force", seed=2)  # with the force law's cap fixture
+    columns = session.recorder.columns
+    recorded = session._fixture_names
+    assert len(session.fixtures) > len(recorded)  # the cap is reported, not recorded
+    first = session.fixtures[0]
+    script = [lambda: None, lambda: setattr(first, "enabled", False)]
+    script.append(lambda: setattr(first, "enabled", True))
+    script.append(
+        lambda: session.controller.add_fixture(
+            PlaneFixture("late", "probe_tip", point=[0, 0, -1.0], normal=[0, 0, 1])
+        )
+    )
+    for change in script:
+        change()
+        for _ in range(3):
+            result = session.step()
+            last = session.recorder.array()[-1]
+            for name in recorded:
+                assert last[columns.index(f"{name}_error")] == result.errors.get(name, 0.0)
+                violation = result.violations.get(name, 0.0)
+                assert last[columns.index(f"{name}_violation")] == violation
+            assert last[columns.index("status")] == STATUS_CODES[result.status]
+        assert (first.name in result.errors) == first.enabled
+    assert "late" in result.errors and "late_error" not in columns
 
 
 # ----- the probe's contact force ----------------------------------------------------------

@@ -299,13 +299,15 @@ def test_the_loop_compiles_none_of_them() -> None:
     before its loop: a compilation mid-run would stall the 500 Hz loop for a second or more."""
     from numba.core.registry import CPUDispatcher
 
+    import app.error_kernels
     import app.row_kernels
+    import app.trace_row
     from app.exercise import list_exercises
     from app.session import Session
 
     kernels = [
         k
-        for module in (step_kernels, app.row_kernels)
+        for module in (step_kernels, app.row_kernels, app.error_kernels, app.trace_row)
         for k in vars(module).values()
         if isinstance(k, CPUDispatcher)
     ]
@@ -319,4 +321,6 @@ def test_the_loop_compiles_none_of_them() -> None:
         for _ in range(20):
             session.step()
     assert [len(k.signatures) for k in kernels] == before
-    assert {"tracking_objective", "joint_box", "row_report"} <= {k.__name__ for k in kernels}
+    names = {k.__name__ for k in kernels}
+    assert {"tracking_objective", "joint_box", "row_report", "fixture_errors"} <= names
+    assert "write_trace_row" in names
