@@ -19,7 +19,8 @@
   pose (acquire, on two processes) and the synthetic-aperture DAS (beamform), with the pose
   count, scatterers and image grid it used. Target ≤ 10 s (issue 11). What is reused and what is
   skipped is in `app.stratus_sa.reconstruct`'s docstring.
-- realtime_factor: simulated time / wall time of a whole headless `stratus_line` run at 500 Hz.
+- realtime_factor: simulated time / wall time of a whole headless `stratus_line` run at 500 Hz,
+  the median of REALTIME_RUNS runs (3 with --quick), which are in realtime_factor_runs.
 - study_runs_per_s: a 100-run study (`app.study`: stratus_line, 2 s of simulated time each, one
   factor of 100 gains) on a process pool of every CPU, from its start to its Parquet file (10
   runs with --quick); `study` has its wall time, workers and runs per second per core.
@@ -48,6 +49,9 @@ from .controller import Controller
 from .session import Session
 from .ultrasound import bench_bmode
 from .ur5_kinematics import UR5_JOINT_NAMES
+
+#: Whole runs behind each realtime factor (their median is reported).
+REALTIME_RUNS = 5
 
 
 def _percentiles(samples: list[float]) -> dict[str, float]:
@@ -152,12 +156,23 @@ def _pose(controller: Any, frame: str) -> tuple[np.ndarray, np.ndarray]:
     return data.site_xpos[sid], data.site_xmat[sid].reshape(3, 3)
 
 
-def bench_realtime(name: str) -> float:
-    session = Session.load(name)
-    t0 = time.perf_counter()
-    session.run()
-    wall = time.perf_counter() - t0
-    return session.duration / wall
+def bench_realtime_runs(name: str, runs: int = REALTIME_RUNS) -> list[float]:
+    """Simulated time / wall time of `runs` whole headless runs of an exercise, in order
+    (each session loaded untimed; the first run of the process is timed too)."""
+    factors = []
+    for _ in range(runs):
+        session = Session.load(name)
+        t0 = time.perf_counter()
+        session.run()
+        wall = time.perf_counter() - t0
+        factors.append(session.duration / wall)
+    return factors
+
+
+def bench_realtime(name: str, runs: int = REALTIME_RUNS) -> float:
+    """The median realtime factor of `runs` whole runs (`bench_realtime_runs`): one run
+    moves by up to ±30 % with this VM's noise."""
+    return float(np.median(bench_realtime_runs(name, runs)))
 
 
 def _lateness(lateness: np.ndarray) -> dict[str, float]:
@@ -357,8 +372,12 @@ def run_benchmarks(*, quick: bool = False) -> dict[str, Any]:
     result["hierarchical_ratio_median"] = (
         result["hierarchical_step_us"]["median"] / result["controller_step_us"]["median"]
     )
-    result["realtime_factor"] = bench_realtime("stratus_line")
-    result["realtime_factor_stratus_force"] = bench_realtime("stratus_force")
+    runs = bench_realtime_runs("stratus_line", 3 if quick else REALTIME_RUNS)
+    result["realtime_factor"] = float(np.median(runs))
+    result["realtime_factor_runs"] = runs
+    result["realtime_factor_stratus_force"] = bench_realtime(
+        "stratus_force", 3 if quick else REALTIME_RUNS
+    )
     result["bmode_300x200_ms"] = bench_bmode(repeats=30 if quick else 300)
     study = bench_study(runs=10 if quick else 100)
     result["study_runs_per_s"] = study.pop("runs_per_s")

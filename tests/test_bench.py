@@ -14,5 +14,7 @@ def test_quick_benchmark_reports_its_keys() -> None:
     )
     assert result["fixture_rows"] == 18  # line 8 + direction 9 + plane 1
     assert result["realtime_factor"] > 0
+    runs = result["realtime_factor_runs"]
+    assert len(runs) == 3 and result["realtime_factor"] == sorted(runs)[1]  # their median
     assert result["study_runs_per_s"] > 0
     assert result["study"]["runs"] == 10 and result["study"]["failed"] == 0
