@@ -128,12 +128,12 @@ class Session:
         self._velocity: tuple[np.ndarray, np.ndarray] | None = None
         self._t_operator = 0.0
         # The scripted hand's poses for a block of cycles ahead (`_advance_handle`): the
-        # operator they are of, the times they are at [s], the positions' and wxyz' row
-        # views, and the next cycle's index.
+        # operator they are of, the times they are at [s], the positions (N, 3) and wxyz
+        # (N, 4), and the next cycle's index.
         self._block_operator: Operator | None = None
         self._block_times: list[float] = []
-        self._block_positions: list[np.ndarray] = []
-        self._block_wxyz: list[np.ndarray] = []
+        self._block_positions = np.zeros((0, 3))
+        self._block_wxyz = np.zeros((0, 4))
         self._block_index = 0
         self._fixture_names = [f.name for f in fixtures]
         self.recorder = Recorder(self._fixture_names, max_rows=max_trace_rows)
@@ -299,7 +299,7 @@ class Session:
         """
         if not operator.poses_in_blocks:  # no cheaper over many times: one at a time
             pose = operator.handle_pose(t)
-            self._block_positions, self._block_wxyz = [pose.position], [pose.wxyz]
+            self._block_positions, self._block_wxyz = pose.position[None], pose.wxyz[None]
             self._block_operator, self._block_times, self._block_index = operator, [t], 0
             return
         # t, t + dt, (t + dt) + dt, …: accumulate adds left to right, as the cycles do.
@@ -307,7 +307,8 @@ class Session:
         steps[0] = t
         times = np.add.accumulate(steps)
         positions, wxyz = operator.poses(times)
-        self._block_positions, self._block_wxyz = list(positions), list(wxyz)
+        # Arrays, a row view made per cycle: 400 views made at once were a 0.1 ms cycle.
+        self._block_positions, self._block_wxyz = positions, wxyz
         self._block_operator, self._block_times, self._block_index = operator, times.tolist(), 0
 
     def step(self) -> StepResult:
