@@ -61,6 +61,25 @@ _SAMPLES = 512
 
 
 @njit(cache=True)
+def _store(
+    times: np.ndarray,
+    positions: np.ndarray,
+    rotations: np.ndarray,
+    i: int,
+    t: float,
+    p: np.ndarray,
+    R: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """Pose i of the pending ones: times[i] = t [s], positions[i] = p [m], rotations[i] = R
+    (one call for what were three numpy assignments)."""
+    times[i] = t
+    for a in range(3):
+        positions[i, a] = p[a]
+        for b in range(3):
+            rotations[i, a, b] = R[a, b]
+
+
+@njit(cache=True)
 def _fold(
     times: np.ndarray,
     projections: np.ndarray,
@@ -168,6 +187,7 @@ class StratusMeter:
         self._state = np.zeros((3, 4))
         self._last_array = np.zeros(3)
         # Compiled (or loaded from numba's cache) now, not in a control cycle.
+        _store(self._times, self._positions, self._rotations, 0, 0.0, np.zeros(3), np.eye(3))
         _fold(
             self._times[:0],
             self._positions[:0],
@@ -183,9 +203,9 @@ class StratusMeter:
     def update(self, t: float, p_world_probe: np.ndarray, R_world_probe: np.ndarray) -> None:
         """Add the pose at time t [s] (position [m], rotation matrix)."""
         i = self._pending
-        self._times[i] = t
-        self._positions[i] = p_world_probe
-        self._rotations[i] = R_world_probe
+        p = np.asarray(p_world_probe, dtype=float)
+        R = np.asarray(R_world_probe, dtype=float)
+        _store(self._times, self._positions, self._rotations, i, float(t), p, R)
         self._pending = i + 1
         if i + 1 == _SAMPLES:
             self._fold_pending()

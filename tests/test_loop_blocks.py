@@ -24,7 +24,7 @@ from app.operators import (
 )
 from app.recording import STATUS_CODES
 from app.session import OPERATOR_BLOCK, Session
-from app.stratus import StratusMeter, _fold, _Running
+from app.stratus import StratusMeter, _fold, _Running, _store
 
 
 def _times(n: int, dt: float = 0.002) -> list[float]:
@@ -216,11 +216,11 @@ def test_the_session_meter_is_current_whenever_read() -> None:
 
 def test_the_fold_kernel_is_compiled_before_the_loop() -> None:
     session = Session.load("stratus_line")
-    before = len(_fold.signatures)
-    assert before >= 1
+    before = [len(_fold.signatures), len(_store.signatures)]
+    assert min(before) >= 1
     session.run(1.2)  # folds on a full store
     assert session.stratus is not None and session.stratus.result()["poses"] > 0
-    assert len(_fold.signatures) == before
+    assert [len(_fold.signatures), len(_store.signatures)] == before
 
 
 # ----- the trace row ----------------------------------------------------------------------
