@@ -60,7 +60,7 @@ import mujoco
 import numpy as np
 from scipy.linalg import lapack
 
-from . import error_kernels, step_kernels
+from . import error_kernels, qp_direct, step_kernels
 from .errors import InvalidPoseError
 from .model import TIP_SITE, UR5_MAX_JOINT_SPEED, site_id
 from .rotations import rotate_world
@@ -276,6 +276,13 @@ class Controller:
         self._starts = self._stops = np.zeros(0, dtype=np.int64)
         self._worst = np.zeros(0)
         self._at_bound = np.zeros(0, dtype=np.bool_)
+        # daqp's C solver called from the step's kernel (`app.qp_direct`), where this daqp's
+        # structs are verified; its struct buffers, Δq and multiplier buffers, and the rho_soft
+        # its settings hold. Otherwise daqp.solve, with the same numbers.
+        self._qp = qp_direct.make_buffers(primal_tol=_PRIMAL_TOL) if qp_direct.AVAILABLE else None
+        self._rho_soft = math.nan  # set at the first solve
+        self._x = np.zeros(nv)
+        self._multipliers = np.zeros(nv)
         self._stack = RowStack(nv, frame)
         for fixture in self.fixtures:
             self._site_ids[fixture.frame] = site_id(model, fixture.frame)
@@ -590,18 +597,51 @@ class Controller:
         nv = self.model.nv
         A, h_rows, sense = stack.A, stack.h, stack.sense
         m = stack.m
+        if stack.owners is not self._owners:  # a new layout: its slots as arrays
+            self._owners = stack.owners
+            self._starts = np.array([start for _, start, _, _ in stack.owners], dtype=np.int64)
+            self._stops = np.array([stop for _, _, stop, _ in stack.owners], dtype=np.int64)
+            self._worst = np.zeros(len(stack.owners))
+            self._at_bound = np.zeros(len(stack.owners), dtype=np.bool_)
+            self._multipliers = np.zeros(nv + m)
         t0 = time.perf_counter()
-        x, _, exitflag, info = daqp.solve(
-            H,
-            f,
-            A,
-            stack.upper,
-            stack.lower,
-            sense,
-            rho_soft=self.params.rho_soft,
-            primal_tol=_PRIMAL_TOL,
-        )
-        iterations = int(info.get("iterations", 0))
+        reported = False  # whether the kernel reported on the Δq it returned
+        if self._qp is not None:
+            # The common path, in one compiled call: daqp's C solver, then the report.
+            if self.params.rho_soft != self._rho_soft:
+                self._rho_soft = self.params.rho_soft
+                qp_direct.set_settings(self._qp.settings, float(self._rho_soft), _PRIMAL_TOL)
+            exitflag, iterations, reported = step_kernels.solve_and_report(
+                qp_direct.QUADPROG_ADDRESS,
+                *self._qp,
+                H,
+                f,
+                A,
+                stack.upper,
+                stack.lower,
+                sense,
+                self._x,
+                self._multipliers,
+                self._starts,
+                self._stops,
+                stack.short,
+                self._worst,
+                self._at_bound,
+            )
+            x: np.ndarray = self._x
+            lam: np.ndarray = self._multipliers
+        else:
+            x, _, exitflag, info = daqp.solve(
+                H,
+                f,
+                A,
+                stack.upper,
+                stack.lower,
+                sense,
+                rho_soft=self.params.rho_soft,
+                primal_tol=_PRIMAL_TOL,
+            )
+            iterations, lam = int(info.get("iterations", 0)), info["lam"]
         status: SolverStatus
         if exitflag == 1:
             status = "optimal"
@@ -611,6 +651,7 @@ class Controller:
             # The safety rows contradict each other (or the joint box): meet them least-squares.
             x, exitflag, info, used = self._contradictory_safety(H, f)
             iterations += used + int(info.get("iterations", 0))
+            lam = info["lam"]
             status = "relaxed" if exitflag > 0 else "failed"
         if exitflag <= 0:
             # Should not happen with a box containing 0; never freeze on it.
@@ -618,39 +659,36 @@ class Controller:
                 H, f, np.zeros((0, nv)), stack.upper[:nv], stack.lower[:nv]
             )
             iterations += int(info.get("iterations", 0))
+            lam = info["lam"]
             status = "fallback" if exitflag > 0 else "failed"
             m = 0
         solve_time = time.perf_counter() - t0
-        dq = np.asarray(x, dtype=float)
-        if status == "failed" or not _finite_sum(dq):
+        dq = np.array(x, dtype=float)  # a copy: x may be the kernel's buffer
+        if status == "failed" or (not reported and not _finite_sum(dq)):  # (reported: finite)
             dq = np.zeros(nv)
             status = "failed"
+            reported = False
         active: tuple[str, ...] = ()
         shortfalls: dict[str, float] = {}
         yielded: tuple[tuple[str, str], ...] = ()
         if stack.slots:
-            if stack.owners is not self._owners:  # a new layout: its slots as arrays
-                self._owners = stack.owners
-                self._starts = np.array([start for _, start, _, _ in stack.owners])
-                self._stops = np.array([stop for _, _, stop, _ in stack.owners])
-                self._worst = np.zeros(len(stack.owners))
-                self._at_bound = np.zeros(len(stack.owners), dtype=np.bool_)
-            lam = info["lam"]
-            # daqp's working set: rows with a non-zero multiplier are at their bound. (None
-            # of these rows' multipliers after a fallback, or when stage 1's answer is kept.)
-            offset = nv if m and len(lam) == nv + m else -1
-            step_kernels.row_report(
-                A,
-                h_rows,
-                dq,
-                lam,
-                offset,
-                self._starts,
-                self._stops,
-                stack.short,
-                self._worst,
-                self._at_bound,
-            )
+            if not reported:
+                # daqp's working set: rows with a non-zero multiplier are at their bound.
+                # (None of these rows' multipliers after a fallback, or when stage 1's answer
+                # is kept.)
+                offset = nv if m and len(lam) == nv + m else -1
+                step_kernels.row_report(
+                    A,
+                    h_rows,
+                    dq,
+                    lam,
+                    offset,
+                    self._starts,
+                    self._stops,
+                    stack.short,
+                    self._worst,
+                    self._at_bound,
+                )
             worst = self._worst.tolist()
             at_bound = self._at_bound.tolist()
             shortfalls = dict(zip(stack.names, worst, strict=True))

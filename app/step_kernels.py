@@ -20,6 +20,8 @@ import math
 import numpy as np
 from numba import njit
 
+from . import qp_direct
+
 #: MuJoCo's mjMINVAL: below it a norm counts as zero (mju_normalize3/4).
 _MINVAL = 1e-15
 
@@ -288,6 +290,53 @@ def row_report(
         active[s] = at_bound
 
 
+@njit(cache=True)
+def solve_and_report(
+    address: int,
+    problem: np.ndarray,
+    settings: np.ndarray,
+    result: np.ndarray,
+    H: np.ndarray,
+    f: np.ndarray,
+    A: np.ndarray,
+    upper: np.ndarray,
+    lower: np.ndarray,
+    sense: np.ndarray,
+    dq: np.ndarray,
+    multipliers: np.ndarray,
+    starts: np.ndarray,
+    stops: np.ndarray,
+    short: np.ndarray,
+    worst: np.ndarray,
+    active: np.ndarray,
+) -> tuple[int, int, bool]:  # pragma: no cover - compiled
+    """The step's QP by daqp's C solver (`app.qp_direct.quadprog`), then, when it succeeded
+    with a finite Δq, the report (`row_report`) on that Δq and daqp's multipliers: one call.
+
+    The QP is ½ΔqᵀHΔq + fᵀΔq over lower ≤ [Δq; A Δq] ≤ upper with daqp's senses; Δq (nv,) and
+    the multipliers (nv + m,) are written into the caller's buffers.
+
+    Returns:
+        (daqp's exitflag, its iterations, whether the report was made): not made when daqp
+        failed (exitflag ≤ 0) or Δq is not finite; the caller then takes its own path.
+    """
+    exitflag, iterations = qp_direct.quadprog(
+        address, problem, settings, result, H, f, A, upper, lower, sense, dq, multipliers
+    )
+    if exitflag <= 0:
+        return exitflag, iterations, False
+    total = 0.0
+    for i in range(dq.shape[0]):
+        total += dq[i]
+    if not math.isfinite(total):  # a sum is NaN or inf whenever an element is
+        return exitflag, iterations, False
+    nv = dq.shape[0]
+    offset = nv if A.shape[0] > 0 else -1  # the rows' multipliers follow the box's
+    h = lower[nv:]  # the rows' lower bounds
+    row_report(A, h, dq, multipliers, offset, starts, stops, short, worst, active)
+    return exitflag, iterations, True
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel, so a control loop never waits for one."""
     R = np.eye(3).reshape(9)
@@ -321,3 +370,27 @@ def warm_up() -> None:
         joint_box(limits, np.zeros(6), 0.95, 0.006, np.zeros(6), math.inf, box)
     slots = np.array([0, 1]), np.array([1, 2])
     row_report(J, dx, dx, np.zeros(12), 6, *slots, dx, np.zeros(2), np.zeros(2, dtype=np.bool_))
+    if qp_direct.AVAILABLE:  # a box and one row, as the stack lays them out
+        problem, settings, result = qp_direct.make_buffers()
+        bounds = np.zeros((2, 7))
+        bounds[0] = 1.0
+        bounds[1] = -1.0
+        solve_and_report(
+            qp_direct.QUADPROG_ADDRESS,
+            problem,
+            settings,
+            result,
+            np.eye(6),
+            np.ones(6),
+            np.ones((1, 6)),
+            bounds[0],
+            bounds[1],
+            np.zeros(7, dtype=np.int32),
+            np.zeros(6),
+            np.zeros(7),
+            np.zeros(1, dtype=np.int64),
+            np.ones(1, dtype=np.int64),
+            np.zeros(1),
+            np.zeros(1),
+            np.zeros(1, dtype=np.bool_),
+        )

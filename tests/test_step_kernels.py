@@ -178,9 +178,15 @@ def test_tracking_objective_is_the_weighted_normal_equations(
     np.testing.assert_allclose(tip_wxyz, expected_tip, rtol=0, atol=1e-15)
     Rt = R.reshape(3, 3).T
     M = np.diag(weights) @ np.block([[Rt, np.zeros((3, 3))], [np.zeros((3, 3)), Rt]])
-    expected_H, expected_f = _objective_reference(M, J, expected_dx, damping)
+    expected_H, _ = _objective_reference(M, J, expected_dx, damping)
     np.testing.assert_allclose(H, expected_H, rtol=1e-13, atol=1e-15)
-    np.testing.assert_allclose(f, expected_f, rtol=1e-12, atol=1e-17)
+    # f is a sum of products that may cancel to rounding noise, of the kernel's own Δx (held
+    # to the reference's above to 1e-15, which near zero is all of it); BLAS sums in an order
+    # that varies with the arrays' alignment. So f is compared with the reference on the
+    # kernel's Δx, each element to the rounding bound of its terms, Σ|Y_ij (MΔx)_i| · 1e-14.
+    Y, r = M @ J, M @ dx
+    bound = 1e-14 * (np.abs(Y).T @ np.abs(r))
+    assert np.all(np.abs(f - (-Y.T @ r)) <= bound), (f, -Y.T @ r, bound)
     if threshold <= 0.0:
         assert far
         return
