@@ -12,15 +12,14 @@ import math
 
 import numpy as np
 import pytest
+from operator_cases import operator_cases
 
 from app.fixtures import PlaneFixture
 from app.operators import (
     HandlePose,
     Operator,
-    Push,
     StaticOperator,
     WaypointOperator,
-    freehand_operator,
 )
 from app.recording import STATUS_CODES
 from app.session import OPERATOR_BLOCK, Session
@@ -37,29 +36,7 @@ def _times(n: int, dt: float = 0.002) -> list[float]:
 
 
 def _operators() -> dict[str, Operator]:
-    operators: dict[str, Operator] = {}
-    for name in ("stratus_line", "stratus_force", "rcm_pivot", "curve_follow"):
-        operator = Session.load(name).operator
-        assert operator is not None
-        operators[name] = operator
-    session = Session.load("stratus_line")
-    operators["freehand"] = freehand_operator(
-        session.exercise.operator,
-        start_position=session.handle.position,
-        start_wxyz=session.start_wxyz,
-        seed=3,
-    )
-    push = Push(start=0.1, duration=0.4, offset=np.array([0.0, 0.004, -0.002]))
-    for tremor in (0.0, 1e-4):
-        operators[f"static_{tremor}"] = StaticOperator(
-            position=session.handle.position,
-            wxyz=session.start_wxyz,
-            duration=1.0,
-            tremor_amplitude=tremor,
-            pushes=[push],
-            seed=5,
-        )
-    return operators
+    return operator_cases(("stratus_line", "stratus_force", "rcm_pivot", "curve_follow"))
 
 
 @pytest.mark.parametrize("name", sorted(_operators()))

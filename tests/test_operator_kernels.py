@@ -16,6 +16,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.testing import assert_array_equal
+from operator_cases import operator_cases
 
 from app import operator_kernels
 from app.errors import InvalidPoseError
@@ -26,7 +27,6 @@ from app.operators import (
     StaticOperator,
     Waypoint,
     WaypointOperator,
-    freehand_operator,
 )
 from app.rotations import quat_from_rotvec, quat_mul
 
@@ -135,30 +135,8 @@ def _waypoint_operators(draw: st.DrawFn) -> WaypointOperator:
 def _exercise_operators() -> dict[str, Operator]:
     """Every shipped exercise's operator, a freehand hand and static ones with pushes."""
     from app.exercise import list_exercises
-    from app.session import Session
 
-    operators: dict[str, Operator] = {}
-    for name in list_exercises():
-        operator = Session.load(name).operator
-        assert operator is not None
-        operators[name] = operator
-    session = Session.load("stratus_line")
-    operators["freehand"] = freehand_operator(
-        session.exercise.operator,
-        start_position=session.handle.position,
-        start_wxyz=session.start_wxyz,
-        seed=3,
-    )
-    push = Push(start=0.1, duration=0.4, offset=np.array([0.0, 0.004, -0.002]))
-    for tremor in (0.0, 1e-4):
-        operators[f"static_{tremor}"] = StaticOperator(
-            position=session.handle.position,
-            wxyz=session.start_wxyz,
-            duration=1.0,
-            tremor_amplitude=tremor,
-            pushes=[push],
-            seed=5,
-        )
+    operators = operator_cases(list_exercises())
     operators["no_waypoints"] = WaypointOperator(
         start_position=START_POSITION,
         start_wxyz=START_WXYZ,
