@@ -145,7 +145,8 @@ class StepResult(NamedTuple):
         errors: Each enabled fixture's current true error (m or rad), before the step.
         violations: Each enabled fixture's error beyond its tolerance (≥ 0), before the step.
         active: Names of fixtures with at least one row at its bound after the step.
-        solve_time: Wall time of the daqp call(s) in [s].
+        solve_time: Wall time of the daqp call(s) in [s] (on the common path the one compiled
+            call that also computes the report's shortfalls, a few dozen flops of it).
         iterations: daqp iterations (summed over the stages).
         shortfalls: Each enabled fixture's worst row shortfall in the solved step,
             max(0, h − H J Δq) in [m] (or [rad]): what the QP gave up this cycle (0 when met).
@@ -203,8 +204,11 @@ class Controller:
     about a microsecond of call overhead per call, more than its flops. So every array is
     preallocated, with its views made once; the fixture rows are one stack refilled in place
     by compiled kernels (`RowStack`, `app.row_kernels`); the objective (spring step,
-    weighting, normal equations, singularity test), the joint box and the step's report are
-    one compiled call each (`app.step_kernels`); and what is left in Python is control flow.
+    weighting, normal equations, singularity test), the joint box and the fixtures' errors
+    (`app.error_kernels`) are one compiled call each; the QP is solved by daqp's C solver
+    from the compiled call that then makes the step's report (`app.qp_direct`,
+    `step_kernels.solve_and_report`: daqp.solve's numbers, without its Python wrapper); and
+    what is left in Python is control flow.
     """
 
     def __init__(
