@@ -32,7 +32,11 @@
   the paced 500 Hz loop (`SimulationRunner`, real time)
   before and during a reconstruction of its own live trace: each cycle's lateness (p50, p99,
   max, in ms), the share of cycles that finished after their deadline, and simulated / wall
-  time. The live panel's "Reconstruct sweep" is that second case.
+  time. The live panel's "Reconstruct sweep" is that second case. Its
+  `ratio_to_realtime_factor` divides the one timed stretch by realtime_factor (a median of
+  runs); `ratio` (against `alone`, timed the same way) is the like-for-like one.
+- realtime_factor_by_exercise (full runs only): five more exercises, each the median of
+  REALTIME_RUNS whole runs.
 """
 
 from __future__ import annotations

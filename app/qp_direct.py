@@ -39,6 +39,7 @@ from __future__ import annotations
 import ctypes
 import importlib.metadata
 import inspect
+import os
 import threading
 from typing import Any, NamedTuple
 
@@ -46,6 +47,7 @@ import daqp
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
+from numba.core.caching import NullCache
 from numba.extending import intrinsic
 
 #: daqp versions whose struct layouts were read off and checked by hand; others are not tried.
@@ -247,6 +249,24 @@ def quadprog(
         address, result.ctypes.data, problem.ctypes.data, settings.ctypes.data
     )
     return r.exitflag, r.iter
+
+
+def cache_follows_this_module(kernel: Any) -> None:
+    """Make numba's on-disk cache of a kernel that calls `quadprog` from another module go
+    stale whenever this file changes, not only when the kernel's own file does.
+
+    numba checks a cached kernel against its own source file's (mtime, size) alone, yet
+    `quadprog` is compiled into every kernel that calls it: after an edit here, a caller's
+    cached machine code would go on filling the C structs the old way. This reaches into
+    numba's cache internals; where they are not found (another numba), the kernel is simply
+    not cached (compiled once per process instead).
+    """
+    stat = os.stat(__file__)
+    try:
+        cache_file = kernel._cache._cache_file
+        cache_file._source_stamp = (cache_file._source_stamp, (stat.st_mtime, stat.st_size))
+    except AttributeError:
+        kernel._cache = NullCache()
 
 
 def _copy(struct: np.ndarray) -> np.ndarray:
@@ -467,13 +487,11 @@ def solve(
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) every signature the hot path uses."""
+    """Compile (or load from the cache) the signatures `solve` uses (the tests' entry; the
+    controller calls `quadprog` inside `step_kernels.solve_and_report`, warmed up there)."""
     if not AVAILABLE:
         return
     n = 6
     H, f, box = np.eye(n), np.zeros(n), np.ones(n)
     for rows in (0, 2):  # a (0, n) A is C-contiguous too: one signature, checked both ways
         solve(H, f, np.ones((rows, n)), np.r_[box, np.ones(rows)], -np.r_[box, np.ones(rows)])
-
-
-warm_up()

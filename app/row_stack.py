@@ -297,7 +297,9 @@ class _AffineKernel:
     """``h = c − H[:, :3] p`` of one affine fixture into its rows (on a frame of its own)."""
 
     def __init__(self, H3: np.ndarray, c: np.ndarray, h_out: np.ndarray) -> None:
-        self._H3, self._c, self._h = np.ascontiguousarray(H3), np.ascontiguousarray(c), h_out
+        # Own writable copies: a fixture's constants are read-only arrays, which numba types
+        # apart (a new compilation in the middle of a run).
+        self._H3, self._c, self._h = np.array(H3, dtype=float), np.array(c, dtype=float), h_out
 
     def __call__(self, p_world_frame: np.ndarray, R_world_frame: np.ndarray) -> None:
         affine_h(self._H3, self._c, p_world_frame, self._h)

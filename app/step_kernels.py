@@ -337,6 +337,10 @@ def solve_and_report(
     return exitflag, iterations, True
 
 
+# It has `qp_direct.quadprog` compiled into it: its cache must also follow qp_direct.py.
+qp_direct.cache_follows_this_module(solve_and_report)
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel, so a control loop never waits for one."""
     R = np.eye(3).reshape(9)

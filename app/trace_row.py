@@ -37,7 +37,7 @@ def write_trace_row(
         p: ``(3,)`` tip position [m]; wxyz: ``(4,)`` tip orientation.
         force: Contact force [N].
         errors, violations: ``(k,)`` the enabled fixtures' [m or rad], in the controller's
-            order (`Controller.last_errors`).
+            order (`Controller.trace_view`).
         columns: int64 ``(k,)`` each one's fixture column (its index among the recorder's
             fixtures), or −1 for a fixture the recorder does not have. A recorded fixture not
             listed (disabled) gets 0 and 0.

@@ -8,12 +8,13 @@ and on fixture sets that contradict themselves (soft, and hard).
 """
 
 import math
+import os
 
 import mujoco
 import numpy as np
 import pytest
 
-from app import qp_direct
+from app import qp_direct, step_kernels
 from app.controller import Controller, StepResult
 from app.exercise import list_exercises
 from app.fixtures import LineFixture, PlaneFixture
@@ -111,3 +112,20 @@ def test_rho_soft_changed_live_reaches_the_c_settings() -> None:
     _same(session.controller.step(*args), twin.step(*args))
     assert session.controller._qp is not None
     assert session.controller._qp.settings[0]["rho_soft"] == 1e-2
+
+
+def test_the_fused_kernels_cache_goes_stale_with_qp_direct() -> None:
+    """numba checks a cached kernel against its own file only; `solve_and_report` has
+    `qp_direct.quadprog` compiled into it, so its cache index is stamped with qp_direct.py's
+    (mtime, size) too, and an index saved under another qp_direct.py is not loaded."""
+    cache_file = step_kernels.solve_and_report._cache._cache_file
+    own, dependency = cache_file._source_stamp
+    stat = os.stat(qp_direct.__file__)
+    assert dependency == (stat.st_mtime, stat.st_size)
+    step_kernels.warm_up()  # saved (or loaded) under the current stamps
+    assert cache_file._load_index()  # what this process would load
+    try:
+        cache_file._source_stamp = (own, (stat.st_mtime + 1.0, stat.st_size))  # an edit
+        assert cache_file._load_index() == {}  # stale: compiled anew
+    finally:
+        cache_file._source_stamp = (own, dependency)

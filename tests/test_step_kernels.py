@@ -179,18 +179,23 @@ def test_tracking_objective_is_the_weighted_normal_equations(
     Rt = R.reshape(3, 3).T
     M = np.diag(weights) @ np.block([[Rt, np.zeros((3, 3))], [np.zeros((3, 3)), Rt]])
     expected_H, _ = _objective_reference(M, J, expected_dx, damping)
-    np.testing.assert_allclose(H, expected_H, rtol=1e-13, atol=1e-15)
+    # Sums of products that may cancel, in Y = MJ as in YᵀY (BLAS sums in an order that varies
+    # with the arrays' alignment): each element is held to the rounding bound of its terms,
+    # 1e-14 · (|M||J|)ᵀ(|M||J|), the standard forward bound of the products with room to spare.
+    Y, Y_abs = M @ J, np.abs(M) @ np.abs(J)
+    H_bound = 1e-14 * (Y_abs.T @ Y_abs) + 1e-14 * damping
+    assert np.all(np.abs(H - expected_H) <= H_bound), (H - expected_H, H_bound)
     # f is a sum of products that may cancel to rounding noise, of the kernel's own Δx (held
     # to the reference's above to 1e-15, which near zero is all of it); BLAS sums in an order
     # that varies with the arrays' alignment. So f is compared with the reference on the
-    # kernel's Δx, each element to the rounding bound of its terms, Σ|Y_ij (MΔx)_i| · 1e-14.
-    Y, r = M @ J, M @ dx
-    bound = 1e-14 * (np.abs(Y).T @ np.abs(r))
+    # kernel's Δx, each element to the rounding bound of its terms, as H above.
+    r = M @ dx
+    bound = 1e-14 * (Y_abs.T @ (np.abs(M) @ np.abs(dx)))
     assert np.all(np.abs(f - (-Y.T @ r)) <= bound), (f, -Y.T @ r, bound)
     if threshold <= 0.0:
         assert far
         return
-    np.testing.assert_allclose(JtJ, J.T @ J, rtol=1e-13, atol=1e-15)
+    assert np.all(np.abs(JtJ - J.T @ J) <= 1e-14 * (np.abs(J).T @ np.abs(J)))
     sigma_min = np.linalg.svd(J, compute_uv=False)[-1]
     if abs(sigma_min - threshold) > 1e-9:  # off the boundary the answer is exact
         assert far == (sigma_min > threshold)
@@ -309,6 +314,7 @@ def test_the_loop_compiles_none_of_them() -> None:
     import app.row_kernels
     import app.trace_row
     from app.exercise import list_exercises
+    from app.fixtures import LineFixture
     from app.session import Session
 
     kernels = [
@@ -326,6 +332,16 @@ def test_the_loop_compiles_none_of_them() -> None:
     for session in sessions:
         for _ in range(20):
             session.step()
+    # What the live server can do mid-run: add an affine fixture on another frame (its
+    # constants are read-only arrays), toggle one off and on.
+    live = sessions[0]
+    live.controller.add_fixture(
+        LineFixture("flange_line", "flange", point=[-0.4, 0.0, 0.3], direction=[0, 0, 1], eps=1e-3)
+    )
+    for toggle in (False, True):
+        live.fixtures[0].enabled = toggle
+        for _ in range(5):
+            live.step()
     assert [len(k.signatures) for k in kernels] == before
     names = {k.__name__ for k in kernels}
     assert {"tracking_objective", "joint_box", "row_report", "fixture_errors"} <= names
