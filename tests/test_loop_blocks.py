@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import pytest
+from former_meter import former_stratus_update
 from operator_cases import operator_cases
 
 from app.fixtures import PlaneFixture
@@ -127,17 +128,7 @@ class EagerMeter:
         self.last = (0.0, 0.0, 0.0)
 
     def update(self, t: float, p: np.ndarray, R: np.ndarray) -> None:
-        m = self.meter
-        along, axial_raw, elevation_raw = (m._axes @ (p - m.point)).tolist()
-        axial = axial_raw - along * m._line_in_axial
-        elevational = elevation_raw - along * m._line_in_elevation
-        rotation = math.acos(min(1.0, max(-1.0, (float((m.R_ideal * R).sum()) - 1.0) / 2.0)))
-        self.last = (axial, elevational, rotation)
-        if t < m.start:
-            return
-        self.axial.add(axial)
-        self.elevational.add(elevational)
-        self.rotation.add(rotation)
+        former_stratus_update(self.meter, self, t, p, R)
 
 
 def _statistics(meter: StratusMeter | EagerMeter) -> list[float]:

@@ -21,6 +21,7 @@ from typing import Any
 import mujoco
 import numpy as np
 import pytest
+from former_meter import former_stratus_update
 
 from app.operators import (
     FreehandOperator,
@@ -36,7 +37,6 @@ from app.recording import STATUS_CODES
 from app.rotations import quat_from_rotvec, quat_mul, rotate_world
 from app.session import Session
 from app.simulation import FEEDFORWARD_CONTACT_FORCE, Simulation
-from app.stratus import StratusMeter
 
 #: Trace columns that are wall-clock times (they differ from run to run).
 WALL_COLUMNS = ("solve_time_s", "step_time_s")
@@ -92,20 +92,6 @@ def reference_handle_pose(operator: Any, t: float) -> HandlePose:
         if weight != 0.0:
             displacement = displacement + weight * push.offset
     return HandlePose._trusted(nominal.position + displacement, nominal.wxyz.copy())
-
-
-def reference_stratus_update(meter: StratusMeter, t: float, p: np.ndarray, R: np.ndarray) -> None:
-    """`StratusMeter.update` in its former form."""
-    along, axial_raw, elevation_raw = (meter._axes @ (p - meter.point)).tolist()
-    axial = axial_raw - along * meter._line_in_axial
-    elevational = elevation_raw - along * meter._line_in_elevation
-    rotation = math.acos(min(1.0, max(-1.0, (float((meter.R_ideal * R).sum()) - 1.0) / 2.0)))
-    meter.last = (axial, elevational, rotation)
-    if t < meter.start:
-        return
-    meter.axial.add(axial)
-    meter.elevational.add(elevational)
-    meter.rotation.add(rotation)
 
 
 def reference_servo_step(sim: Simulation, dq: np.ndarray) -> None:
@@ -194,7 +180,7 @@ class ReferenceLoop:
         p, R = controller.frame_pose("probe_tip")
         wxyz = controller.tip_wxyz
         if s.stratus is not None:
-            reference_stratus_update(s.stratus, t, p, R)
+            former_stratus_update(s.stratus, s.stratus, t, p, R)
         s._last_time, s._last_force = t, force
         reference_servo_step(sim, self.delay(result.dq))
         row = [t, *q.tolist(), *p.tolist(), *wxyz.tolist(), force]
