@@ -9,7 +9,15 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from app.errors import FixtureParameterError
-from app.fixtures import SurfaceFixture, SurfaceNormalFixture, make_fixture
+from app.fixtures import (
+    DirectionFixture,
+    SurfaceFixture,
+    SurfaceNormalFixture,
+    make_fixture,
+    polygon_normals,
+)
+from app.fixtures.base import changes
+from app.fixtures.polygon import skew
 from app.fixtures.reference import apply_step, solve_task_step
 
 SEEDS = st.integers(min_value=0, max_value=2**31 - 1)
@@ -141,3 +149,96 @@ def test_set_depth_changes_only_the_depth() -> None:
     with pytest.raises(FixtureParameterError, match="depth"):
         fx.set_depth(float("inf"))
     assert fx.depth == 0.002
+
+
+def _normal_fixture(n: int = 8) -> SurfaceNormalFixture:
+    return SurfaceNormalFixture(
+        "normal",
+        "probe_tip",
+        shape="cylinder",
+        point=[-0.45, 0.22, -0.1],
+        direction=[1, 0, 0],
+        radius=0.2,
+        eps=0.005,
+        n=n,
+    )
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(seed=SEEDS, n=st.integers(min_value=3, max_value=64))
+def test_following_the_skin_gives_a_fresh_direction_fixtures_rows(seed: int, n: int) -> None:
+    """Re-aimed in place (no validation, no rebuild, no change counted), the rows and the error
+    are those of a direction fixture built on the local inward normal (to rounding: that one's
+    direction is normalised once more)."""
+    rng = np.random.default_rng(seed)
+    fx = _normal_fixture(n)
+    revision, counted = fx._inner.revision, changes()
+    angle = float(rng.uniform(-1.0, 1.0))
+    p = np.array([rng.uniform(-0.5, -0.4), 0.22 + 0.2 * np.sin(angle), -0.1 + 0.2 * np.cos(angle)])
+    R = Rotation.random(random_state=seed).as_matrix()
+    H, h = fx.rows(p, R)
+    error = fx.error(p, R)
+    assert (fx._inner.revision, changes()) == (revision, counted)
+    _, normal = fx.surface.distance_and_normal(p)
+    fresh = DirectionFixture("normal", "probe_tip", direction=-normal, eps=0.005, n=n)
+    H_fresh, h_fresh = fresh.rows(p, R)
+    np.testing.assert_allclose(H, H_fresh, rtol=0.0, atol=1e-14)
+    np.testing.assert_allclose(h, h_fresh, rtol=0.0, atol=1e-14)
+    assert error == pytest.approx(fresh.error(p, R), abs=1e-15)
+    np.testing.assert_allclose(
+        fx._inner.params()["direction"], fresh.params()["direction"], rtol=0.0, atol=4e-16
+    )
+
+
+def test_direction_maps_are_the_per_row_blocks() -> None:
+    """The rows' maps, built at once, are the design's per-row blocks [[u]×; u], then U,
+    −[ℓ^d]× and ℓ^d (the form `row_kernels.direction_rows` reads)."""
+    for n in (3, 8, 64):
+        fx = DirectionFixture("d", "probe_tip", direction=[0.3, -0.5, 0.8], eps=0.05, n=n)
+        d = fx.params()["direction"]
+        U = polygon_normals(np.asarray(d), n)
+        blocks = [np.vstack((skew(u), u)) for u in U]
+        expected = np.vstack((*blocks, U, -skew(np.asarray(d)), np.asarray(d)[None, :]))
+        assert fx._linear.tobytes() == expected.tobytes()
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(seed=SEEDS)
+def test_surface_geometry_matches_numpy(seed: int) -> None:
+    """The float arithmetic of `SkinSurface.distance_and_normal` is numpy's formula to
+    rounding, for a plane and a cylinder."""
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    point = rng.uniform(-0.5, 0.5, size=3)
+    p = rng.uniform(-0.5, 0.5, size=3)
+    cylinder = make_fixture(
+        {
+            "type": "surface",
+            "name": "c",
+            "frame": "probe_tip",
+            "shape": "cylinder",
+            "point": point.tolist(),
+            "direction": axis.tolist(),
+            "radius": 0.2,
+            "eps": 1e-4,
+        }
+    ).surface
+    w = p - point
+    radial = w - axis * (axis @ w)
+    s, normal = cylinder.distance_and_normal(p)
+    assert s == pytest.approx(np.linalg.norm(radial) - 0.2, abs=1e-15)
+    np.testing.assert_allclose(normal, radial / np.linalg.norm(radial), atol=1e-14)
+    plane = make_fixture(
+        {
+            "type": "surface",
+            "name": "p",
+            "frame": "probe_tip",
+            "point": point.tolist(),
+            "direction": axis.tolist(),
+            "eps": 1e-4,
+        }
+    ).surface
+    s, normal = plane.distance_and_normal(p)
+    assert s == pytest.approx(float(axis @ w), abs=1e-15)
+    np.testing.assert_allclose(normal, axis, atol=1e-15)
