@@ -48,7 +48,7 @@ import numpy as np
 from llvmlite import ir
 from numba import njit, types
 from numba.core.caching import NullCache
-from numba.extending import intrinsic
+from numba.extending import intrinsic, overload
 
 #: daqp versions whose struct layouts were read off and checked by hand; others are not tried.
 VERIFIED_VERSIONS = ("0.11.0",)
@@ -167,10 +167,21 @@ def _call_quadprog(typingctx, address, result, problem, settings):  # type: igno
     return sig, codegen
 
 
-@njit(cache=True)
-def _block(array: np.ndarray, itemsize: int) -> bool:  # pragma: no cover - compiled
-    """Whether `array` is one contiguous block of `itemsize`-byte elements."""
-    return array.itemsize == itemsize and array.flags.c_contiguous
+def _block(array: np.ndarray, dtype: Any) -> bool:
+    """Whether `array` is one C-contiguous block of `dtype` elements (in kernels only: the
+    overload below decides the dtype when the kernel compiles)."""
+    raise NotImplementedError("qp_direct._block is for compiled kernels")
+
+
+@overload(_block)
+def _block_typed(array: Any, dtype: Any) -> Any:  # pragma: no cover - compiled
+    # The dtype itself, not its size: int64 bits read as doubles would "solve" to NaN.
+    same = isinstance(array, types.Array) and array.dtype == dtype.instance_type
+
+    def impl(array: Any, dtype: Any) -> bool:  # (numba: the same parameters as above)
+        return same and array.flags.c_contiguous
+
+    return impl
 
 
 @njit(cache=True)
@@ -210,8 +221,9 @@ def quadprog(
         raise ValueError("m - A.shape[0] simple bounds must be between 0 and n")
     # The C code walks each array as one block of doubles (of ints for sense).
     if not (
-        _block(H, 8) and _block(f, 8) and _block(A, 8) and _block(bupper, 8)
-        and _block(blower, 8) and _block(x, 8) and _block(lam, 8) and _block(sense, 4)
+        _block(H, np.float64) and _block(f, np.float64) and _block(A, np.float64)
+        and _block(bupper, np.float64) and _block(blower, np.float64)
+        and _block(x, np.float64) and _block(lam, np.float64) and _block(sense, np.int32)
     ):  # fmt: skip
         raise ValueError("the arrays must be C-contiguous, float64 (sense int32)")
     p = problem[0]

@@ -205,6 +205,11 @@ class StratusMeter:
         i = self._pending
         p = np.asarray(p_world_probe, dtype=float)
         R = np.asarray(R_world_probe, dtype=float)
+        if p.shape != (3,) or R.shape != (3, 3):  # the kernel copies 3 and 9 numbers blindly
+            raise ValueError(
+                f"StratusMeter.update: a pose is a position (3,) and a rotation (3, 3), "
+                f"got shapes {p.shape} and {R.shape}"
+            )
         _store(self._times, self._positions, self._rotations, i, float(t), p, R)
         self._pending = i + 1
         if i + 1 == _SAMPLES:

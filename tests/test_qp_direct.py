@@ -220,6 +220,18 @@ def test_wrong_shapes_raise_instead_of_writing() -> None:
             address, *buffers, H, f, A, bupper, blower, sense.astype(np.int64), np.zeros(NV),
             np.zeros(10),
         )  # fmt: skip
+    # Same-sized elements of another type: their bits would be read as doubles (or int32s).
+    wrong_types = {
+        "int64 H": (H.astype(np.int64), sense, np.zeros(NV)),
+        "float32 sense": (H, sense.astype(np.float32), np.zeros(NV)),
+        "int64 x": (H, sense, np.zeros(NV, dtype=np.int64)),
+    }
+    for label, (H_case, sense_case, x_case) in wrong_types.items():
+        with pytest.raises(ValueError, match="float64"):
+            qp_direct.quadprog(
+                address, *buffers, H_case, f, A, bupper, blower, sense_case, x_case, np.zeros(10)
+            )
+        assert label and not np.any(x_case)  # nothing written
     with pytest.raises(ValueError):  # no address: unavailable
         qp_direct.quadprog(0, *buffers, H, f, A, bupper, blower, sense, np.zeros(NV), np.zeros(10))
 

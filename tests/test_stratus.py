@@ -157,3 +157,17 @@ def test_stratus_line_summary_has_the_sweep_quality() -> None:
 def test_bad_stratus_table(spec: dict, key: str) -> None:
     with pytest.raises(ExerciseError, match=key):
         meter_from_spec(spec, R_IDEAL, "x.toml")
+
+
+@pytest.mark.parametrize(
+    "p, R",
+    [(np.zeros(2), np.eye(3)), (np.zeros(4), np.eye(3)), (np.zeros(3), np.eye(2))],
+    ids=["p (2,)", "p (4,)", "R (2, 2)"],
+)
+def test_a_misshapen_pose_is_refused_and_nothing_is_stored(p: np.ndarray, R: np.ndarray) -> None:
+    meter = StratusMeter(point=LINE_POINT, direction=LINE_DIRECTION, R_world_ideal=R_IDEAL)
+    meter.update(0.0, np.asarray(LINE_POINT, dtype=float), R_IDEAL)
+    before = meter.result()
+    with pytest.raises(ValueError, match=r"shapes"):
+        meter.update(0.1, p, R)
+    assert meter.result() == before  # still the one pose
