@@ -370,6 +370,10 @@ class Desk:
         self.page.locator("#running").wait_for(state="hidden", timeout=60_000)
         link = self.page.locator(f'a.report-link[data-attempt="{attempt_id}"]')
         link.wait_for(state="visible")
+        # The desk relists every 3 s while an earlier attempt's image terms are pending, so the
+        # link may stand there already, from before the finish, saying "running": wait for the
+        # list that the finish itself asked for.
+        expect(link).not_to_have_text(re.compile(r": running$"), timeout=60_000)
         assert self.page.text_content("#error") == ""
         return link.text_content() or ""
 
