@@ -94,8 +94,8 @@ def test_cylinder_distance_and_normal() -> None:
     assert fx.indentation(np.array([-0.45, 0.22, 0.099])) == pytest.approx(0.001)
 
 
-def test_normal_fixture_follows_the_skin() -> None:
-    fx = SurfaceNormalFixture(
+def _normal_fixture(n: int = 8) -> SurfaceNormalFixture:
+    return SurfaceNormalFixture(
         "normal",
         "probe_tip",
         shape="cylinder",
@@ -103,7 +103,12 @@ def test_normal_fixture_follows_the_skin() -> None:
         direction=[1, 0, 0],
         radius=0.2,
         eps=0.005,
+        n=n,
     )
+
+
+def test_normal_fixture_follows_the_skin() -> None:
+    fx = _normal_fixture()
     angle = 0.3
     p = np.array([-0.45, 0.22 + 0.2 * np.sin(angle), -0.1 + 0.2 * np.cos(angle)])
     inward = -np.array([0, np.sin(angle), np.cos(angle)])
@@ -149,19 +154,6 @@ def test_set_depth_changes_only_the_depth() -> None:
     with pytest.raises(FixtureParameterError, match="depth"):
         fx.set_depth(float("inf"))
     assert fx.depth == 0.002
-
-
-def _normal_fixture(n: int = 8) -> SurfaceNormalFixture:
-    return SurfaceNormalFixture(
-        "normal",
-        "probe_tip",
-        shape="cylinder",
-        point=[-0.45, 0.22, -0.1],
-        direction=[1, 0, 0],
-        radius=0.2,
-        eps=0.005,
-        n=n,
-    )
 
 
 @settings(max_examples=40, deadline=None, derandomize=True)
