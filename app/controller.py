@@ -656,6 +656,7 @@ class Controller:
             x, exitflag, info, used = self._contradictory_safety(H, f)
             iterations += used + int(info.get("iterations", 0))
             lam = info["lam"]
+            reported = False  # another x: the kernel's report is not of it
             status = "relaxed" if exitflag > 0 else "failed"
         if exitflag <= 0:
             # Should not happen with a box containing 0; never freeze on it.
@@ -664,6 +665,7 @@ class Controller:
             )
             iterations += int(info.get("iterations", 0))
             lam = info["lam"]
+            reported = False
             status = "fallback" if exitflag > 0 else "failed"
             m = 0
         solve_time = time.perf_counter() - t0
